@@ -1,0 +1,18 @@
+"""vsjax: volume-scattering parameters of translucent plates, by Monte Carlo in JAX."""
+
+import jax as _jax
+
+# vsjax computes in float64 unless asked for float32 (see README, Conventions)
+_jax.config.update("jax_enable_x64", True)
+
+from ._estimate import Estimate as Estimate, forward as forward, integrals as integrals
+from ._interface import AbstractFace as AbstractFace, Smooth as Smooth, cos_snell as cos_snell, fresnel_r as fresnel_r
+from ._phase import (
+    AbstractPhase as AbstractPhase,
+    GeneralizedHG as GeneralizedHG,
+    HenyeyGreenstein as HenyeyGreenstein,
+    Isotropic as Isotropic,
+)
+from ._slab import Medium as Medium, Slab as Slab
+from ._version import __version__ as __version__
+from ._walk import AngularGrid as AngularGrid, Walk as Walk, WalkTally as WalkTally, ballistic as ballistic, walk as walk

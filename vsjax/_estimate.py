@@ -1,0 +1,189 @@
+"""From walk counts to R, T, A, residual, BRDF/BTDF, each with its standard error.
+
+Protocol: `estimate(tally, kappa, config)` turns one `WalkTally` into an
+`Estimate`; `forward(...)` runs one forward model from user units (mm, degrees);
+`forward_batch(cases)` runs many, one compilation per scene structure.
+
+Every MC photon carries the weight W of the forced first collision, and after m
+interactions W (1 - kappa)^m of it is left.  With H[e, m] the number of photons
+that ended in e (front, back, inside) after m interactions, out of N:
+
+    R = R_specular + W sum_m H[front, m] q^m / N,   q = 1 - kappa
+
+and likewise T, the residual (weight still inside) and A (what was absorbed,
+W (1 - q^m) per photon).  R + T + A + residual = 1 holds to rounding by
+construction.  The standard error is that of a mean over photons (each photon
+contributes once): sqrt((<x^2> - <x>^2) / (N - 1)).  Because the counts do not
+depend on kappa, any number of kappa values, and d/dkappa, reuse one walk.
+"""
+
+import math
+from dataclasses import dataclass, field
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+from ._interface import Smooth
+from ._phase import AbstractPhase, GeneralizedHG, HenyeyGreenstein, Isotropic
+from ._slab import check_count, check_range
+from ._walk import BACK, FRONT, INSIDE, AngularGrid, Walk, WalkTally, walk
+
+SCALARS = ("R", "T", "R_specular", "T_direct", "A", "residual")
+
+
+@jax.custom_jvp
+def survival(q: Array, m: Array) -> Array:
+    """q**m for integer counts m >= 0, with a derivative that is finite at q = 0."""
+    return jnp.power(q, m)
+
+
+@survival.defjvp
+def _survival_jvp(primals, tangents):
+    q, m = primals
+    dq, _ = tangents
+    slope = jnp.where(m > 0, m * jnp.power(q, jnp.maximum(m - 1, 0)), 0)
+    return jnp.power(q, m), slope * dq
+
+
+def _mean_and_stderr(counts: Array, x: Array, n_photons: int):
+    """Mean of per-photon values x[m] (one per count bin) and its standard error."""
+    s1 = jnp.sum(counts * x) / n_photons
+    s2 = jnp.sum(counts * x * x) / n_photons
+    var = jnp.maximum(s2 - s1 * s1, 0) / max(n_photons - 1, 1)
+    return s1, jnp.sqrt(var)
+
+
+class Estimate(eqx.Module):
+    """Integral and angular tallies of one forward model, with standard errors.
+
+    `brdf`/`btdf` (1/sr, shape (n_theta, n_phi), on `grid`) exclude the specular
+    reflection and the direct beam, which are delta functions reported as
+    `R_specular` and `T_direct`: sum(brdf * projected solid angle) = R - R_specular.
+    """
+
+    R: Array
+    T: Array
+    R_specular: Array
+    T_direct: Array
+    A: Array
+    residual: Array
+    R_stderr: Array
+    T_stderr: Array
+    R_specular_stderr: Array
+    T_direct_stderr: Array
+    A_stderr: Array
+    residual_stderr: Array
+    dR_dkappa: Array
+    dT_dkappa: Array
+    steps_per_photon: Array
+    brdf: Array | None = None
+    btdf: Array | None = None
+    brdf_stderr: Array | None = None
+    btdf_stderr: Array | None = None
+
+
+def integrals(tally: WalkTally, kappa: Array, n_photons: int) -> dict:
+    """R, T, A, residual (and standard errors) for any kappa from one walk's counts."""
+    counts = tally.counts.astype(tally.weight.dtype)
+    kappa = jnp.asarray(kappa, tally.weight.dtype)
+    m = jnp.arange(counts.shape[1], dtype=counts.dtype)
+    w = tally.weight
+    left = survival(1 - kappa, m)
+    out = {}
+    for name, row in (("R", FRONT), ("T", BACK), ("residual", INSIDE)):
+        mean, err = _mean_and_stderr(counts[row], left, n_photons)
+        out[name], out[f"{name}_stderr"] = w * mean, w * err
+    mean, err = _mean_and_stderr(jnp.sum(counts, axis=0), 1 - left, n_photons)
+    out["A"], out["A_stderr"] = w * mean, w * err
+    out["R"] = out["R"] + tally.R_specular
+    out["T"] = out["T"] + tally.T_direct
+    out["R_specular"], out["T_direct"] = tally.R_specular, tally.T_direct
+    out["R_specular_stderr"] = out["T_direct_stderr"] = jnp.zeros_like(w)
+    return out
+
+
+def estimate(tally: WalkTally, kappa: Array, config: Walk) -> Estimate:
+    N = config.n_photons
+    out = integrals(tally, kappa, N)
+    dR, dT = jax.jacfwd(lambda k: (lambda o: (o["R"], o["T"]))(integrals(tally, k, N)))(
+        jnp.asarray(kappa, tally.weight.dtype)
+    )
+    angular = {}
+    if config.grid is not None:
+        omega = jnp.asarray(config.grid.projected_solid_angle(), tally.weight.dtype)
+        s1, s2 = tally.angular / N, tally.angular_sq / N
+        if not config.track_azimuth:  # azimuth-averaged: every exit sits in phi bin 0
+            s1, s2, omega = s1[..., :1], s2[..., :1], jnp.sum(omega, axis=1, keepdims=True)
+        err = jnp.sqrt(jnp.maximum(s2 - s1 * s1, 0) / max(N - 1, 1))
+        shape = tally.angular.shape
+        f = jnp.broadcast_to(tally.weight * s1 / omega, shape)
+        e = jnp.broadcast_to(tally.weight * err / omega, shape)
+        angular = dict(brdf=f[0], btdf=f[1], brdf_stderr=e[0], btdf_stderr=e[1])
+    return Estimate(
+        **out, dR_dkappa=dR, dT_dkappa=dT, steps_per_photon=tally.steps / N, **angular
+    )
+
+
+_jit_walk = eqx.filter_jit(walk)
+
+
+def _phase_for(g, gamma) -> AbstractPhase:
+    if gamma is None or float(gamma) == 1.5:
+        return HenyeyGreenstein(g)
+    return GeneralizedHG(g, gamma)
+
+
+def check_forward_args(thickness, n, mu, kappa, g, gamma, incidence, photons, steps):
+    check_range("thickness", thickness, 0, low_open=True)
+    check_range("n", n, 1)
+    check_range("mu", mu, 0, low_open=True)
+    check_range("kappa", kappa, 0, 1)
+    check_range("g", g, -1, 1, low_open=True, high_open=True)
+    check_range("gamma", gamma, 0, low_open=True)
+    check_range("incidence", incidence, 0, 90, high_open=True)
+    check_count("photons", photons)
+    check_count("steps", steps)
+
+
+def forward(
+    thickness: float,
+    n: float,
+    mu: float,
+    kappa: float,
+    g: float,
+    gamma: float = 1.5,
+    incidence: float = 0.0,
+    *,
+    photons: int = 100_000,
+    steps: int = 2000,
+    seed: int = 0,
+    precision: str = "float64",
+    grid: AngularGrid | None = None,
+    lanes: int = 16384,
+    front=Smooth(),
+    back=Smooth(),
+) -> Estimate:
+    """One forward model of a plate.
+
+    **Arguments:** `thickness` h (mm), `n` host index, `mu` mean free path (mm),
+    `kappa` absorption probability per interaction, `g` and `gamma` of the
+    generalized Henyey-Greenstein phase function (gamma = 1.5: Henyey-Greenstein),
+    `incidence` polar angle of the beam in air (degrees), `photons`, `steps` (cap
+    per photon), `seed`, `precision`, `grid` (exit bins for BRDF/BTDF, or None).
+
+    **Returns:** an `Estimate`.
+    """
+    check_forward_args(thickness, n, mu, kappa, g, gamma, incidence, photons, steps)
+    config = Walk(
+        n_photons=photons, n_steps=steps, lanes=lanes, grid=grid,
+        track_azimuth=grid is not None and incidence > 0, precision=precision, front=front, back=back,
+    )
+    dtype = config.dtype
+    tau = jnp.asarray(thickness / mu, dtype)
+    nu_in = jnp.asarray(math.cos(math.radians(incidence)), dtype)
+    phase = _phase_for(jnp.asarray(g, dtype), jnp.asarray(gamma, dtype))
+    tally = _jit_walk(config, tau, jnp.asarray(n, dtype), nu_in, phase, jax.random.key(seed), jnp.asarray(kappa, dtype))
+    return estimate(tally, kappa, config)

@@ -1,0 +1,394 @@
+"""The photon walk in a plate, in optical units, with recycled lanes.
+
+Protocol: `walk(config, tau, n, nu_in, phase, key, kappa)` follows
+`config.n_photons` photons through a slab of optical thickness ``tau = h / mu``
+and host index ``n``, lit from air at incidence cosine ``nu_in``, and returns a
+`WalkTally`: for each way a photon can end (front face, back face, still inside
+after `n_steps` steps) the number of photons that ended so after each number of
+interactions; optionally exit-direction histograms for one ``kappa``.
+
+Everything is in optical units (lengths in mean free paths), so ``mu`` enters only
+through ``tau`` and ``kappa`` not at all: a photon carries the constant weight
+``W`` of the forced first collision (below) and absorption multiplies it by
+``(1 - kappa) ** m`` after ``m`` interactions.  One set of walks therefore serves
+every kappa exactly, and the derivative in kappa is a sum over the same counts
+(`_estimate.py`).
+
+NOTE: choices, measured on the paper's PMMA plate (tau = 10, n = 1.495, g = 0.75;
+`benchmarks/forward.py`):
+
+- Whole-photon choices at the faces (reflect with probability R_F, else leave).
+  Splitting the weight at every face took ~300 steps per photon for a 13 percent
+  lower per-photon variance; the whole-photon walk takes ~50.  Because each photon
+  ends exactly once, its ending is a single (code, interaction count) pair: the
+  tallies are integer counts, exact to sum in any order, so chunks, lanes and
+  devices combine bitwise-identically.
+- Forced first collision with the ballistic part done analytically.  For smooth
+  faces the unscattered beam (specular reflection, direct transmission and their
+  internal multiple reflections) is a geometric series in closed form; every MC
+  photon is forced to interact inside the slab, with weight W = 1 - R_specular -
+  T_direct.  So kappa = 1 and tiny tau are exact, and no MC photon is wasted on
+  the beam.  The depth of the forced collision is sampled exactly: the ballistic
+  path is periodic (front-to-back, back-to-front), and the round trip on which
+  the collision happens does not change where it is.
+- Total internal reflection folds the path.  Smooth faces with air on both sides
+  share the critical angle, so a direction beyond it reflects at every face hit
+  with certainty; its next interaction is the free path unfolded through the
+  mirrors, one step instead of one per face hit.  (Thin plates would otherwise
+  spend thousands of steps per interaction bouncing.)
+- Recycled lanes: a fixed number of lanes each run a photon; every `block` steps
+  the lanes whose photons ended take the next photon indices.  The random numbers
+  of photon ``i`` depend only on (key, i, step, purpose) (`_rng.py`), so each
+  photon's walk is the same whichever lane runs it, and common random numbers
+  survive.  The cost is the mean walk length, not the step cap.  When few photons
+  are left the active lanes are gathered into a narrower array (phases of
+  decreasing width), so the long tail of the walk-length distribution does not
+  keep every lane busy.  Memory is bounded by the lane count for any photon count.
+- One step is either a face hit or an interaction (the next free path is drawn
+  afresh after a reflection: exponential paths are memoryless).
+"""
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jax import Array, lax
+
+from . import _rng
+from ._interface import Smooth, cos_snell, fresnel_r
+from ._phase import AbstractPhase
+
+# endings of a photon, the first index of `WalkTally.counts`
+FRONT, BACK, INSIDE = 0, 1, 2
+
+
+# |nu| above this counts as along the normal when rotating a direction: the
+# general rotation divides by sqrt(1 - nu^2)
+_NU_POLE = 0.99999
+
+_NARROWING = 16  # each tail phase has 1/16 of the lanes of the one before
+_MIN_LANES = 256
+
+
+class AngularGrid(eqx.Module):
+    """Exit-direction bins: polar angle theta from the outward normal, azimuth phi
+    from the plane of incidence (0 = forward side), both in degrees; phi in [0, 180]
+    (the two sides of the plane of incidence are folded together)."""
+
+    theta_edges: tuple[float, ...] = tuple(float(t) for t in range(0, 91, 5))
+    phi_edges: tuple[float, ...] = tuple(float(p) for p in range(0, 181, 15))
+
+    def __check_init__(self):
+        for name, edges, top in (("theta_edges", self.theta_edges, 90.0), ("phi_edges", self.phi_edges, 180.0)):
+            e = list(edges)
+            if len(e) < 2 or e != sorted(e) or len(set(e)) != len(e) or e[0] < 0 or e[-1] > top:
+                raise ValueError(f"{name} must increase strictly within [0, {top:g}] degrees, got {edges}")
+
+    def projected_solid_angle(self):
+        """Integral of cos(theta) d omega over each bin, both sides of the plane
+        of incidence together, shape (n_theta, n_phi), sr."""
+        import numpy as np
+
+        t = np.radians(self.theta_edges)
+        p = np.radians(self.phi_edges)
+        ring = 0.5 * np.diff(np.sin(t) ** 2)
+        return 2 * np.outer(ring, np.diff(p))
+
+
+class Walk(eqx.Module):
+    """Static configuration of a walk: what is compiled, not the physical numbers."""
+
+    n_photons: int = 100_000
+    n_steps: int = 2000
+    lanes: int = 16384
+    block: int = 8
+    grid: AngularGrid | None = None
+    track_azimuth: bool = False
+    precision: str = "float64"
+    front: Smooth = Smooth()
+    back: Smooth = Smooth()
+
+    def __check_init__(self):
+        for name in ("n_photons", "n_steps", "lanes", "block"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ValueError(f"{name} = {v!r} must be an integer >= 1")
+        if self.precision not in ("float32", "float64"):
+            raise ValueError(f"precision = {self.precision!r} must be 'float32' or 'float64'")
+        for name, face in (("front", self.front), ("back", self.back)):
+            if not isinstance(face, Smooth):
+                raise ValueError(f"{name}: only Smooth faces are implemented, got {face!r}")
+
+    @property
+    def dtype(self):
+        return jnp.float32 if self.precision == "float32" else jnp.float64
+
+
+Walk.__init__.__doc__ = """**Arguments:**
+
+- `n_photons`: photons to follow (after the analytic ballistic part).
+- `n_steps`: the most steps (interactions or face hits) one photon may take
+  after its forced first collision; what is still inside then is the `residual`.
+- `lanes`: photons processed side by side (memory scales with this, not with
+  `n_photons`).
+- `block`: steps between refills of finished lanes.
+- `grid`: exit-direction bins for BRDF/BTDF tallies, or None for integrals only.
+- `track_azimuth`: follow the azimuth (needed for angular tallies at oblique
+  incidence; at normal incidence the tallies are azimuth-averaged).
+- `precision`: "float32" or "float64" arithmetic in the walk.
+"""
+
+
+class WalkTally(eqx.Module):
+    """What a walk returns (counts are exact integers; sums are per unit weight)."""
+
+    counts: Array  # int32 (3, n_steps + 2): photons by ending and interaction count
+    angular: Array | None  # (2, n_theta, n_phi): sum over exits of (1-kappa)^m
+    angular_sq: Array | None  # the same for (1-kappa)^(2m)
+    weight: Array  # W, the weight of every MC photon (forced collision)
+    R_specular: Array
+    T_direct: Array
+    steps: Array  # total steps taken by all photons (float)
+
+
+class Ballistic(eqx.Module):
+    """The unscattered beam in closed form, for smooth faces with air outside."""
+
+    R_specular: Array
+    T_direct: Array
+    weight: Array  # 1 - R_specular - T_direct: what interacts at least once
+    nu_t: Array  # cosine of the refracted beam inside
+    p_forward: Array  # probability that the first collision is on a forward pass
+    expm1_neg_pass: Array  # exp(-tau/nu_t) - 1, the loss on one pass
+
+
+def ballistic(tau: Array, n: Array, nu_in: Array) -> Ballistic:
+    """Unscattered reflection and transmission with all internal reflections.
+
+    With r the Fresnel reflectance (the same outside and inside, by reciprocity),
+    e = exp(-tau / nu_t) and rho = r^2 e^2 the loss over a round trip:
+    T_direct = (1-r)^2 e / (1-rho), R_specular = r + (1-r)^2 r e^2 / (1-rho).
+    """
+    one = jnp.ones_like(n)
+    r_out = fresnel_r(nu_in, one, n)
+    nu_t = cos_snell(nu_in, one, n)
+    r_in = fresnel_r(nu_t, n, one)
+    em1 = jnp.expm1(-tau / nu_t)  # e - 1, accurate for tiny tau
+    e = 1 + em1
+    rho = r_in * r_in * e * e
+    into = 1 - r_out
+    t_direct = into * e * (1 - r_in) / (1 - rho)
+    r_spec = r_out + into * e * e * r_in * (1 - r_in) / (1 - rho)
+    # interaction mass on the two passes of a round trip: (1-e) and r_in e (1-e)
+    p_forward = 1 / (1 + r_in * e)
+    weight = into * (-em1) * (1 + r_in * e) / (1 - rho)
+    return Ballistic(r_spec, t_direct, weight, nu_t, p_forward, em1)
+
+
+def _scatter(phase: AbstractPhase, ux, uy, uz, u_cos, u_azimuth, track_azimuth: bool):
+    """New direction after scattering by the phase function (3-D rotation)."""
+    c = jnp.clip(phase.sample(u_cos), -1, 1)
+    sin_s = jnp.sqrt(jnp.maximum(1 - c * c, 0))
+    angle = (2 * math.pi) * u_azimuth
+    cos_p = jnp.cos(angle)
+    sin_perp = jnp.sqrt(jnp.maximum(1 - uz * uz, 0))
+    if not track_azimuth:
+        uz_new = jnp.clip(uz * c + sin_perp * sin_s * cos_p, -1, 1)
+        return ux, uy, uz_new
+    sin_p = jnp.sin(angle)
+    pole = jnp.abs(uz) > _NU_POLE
+    safe = jnp.where(pole, 1, sin_perp)
+    ux_g = sin_s * (ux * uz * cos_p - uy * sin_p) / safe + ux * c
+    uy_g = sin_s * (uy * uz * cos_p + ux * sin_p) / safe + uy * c
+    uz_g = -sin_s * cos_p * sin_perp + uz * c
+    ux_n = jnp.where(pole, sin_s * cos_p, ux_g)
+    uy_n = jnp.where(pole, sin_s * sin_p, uy_g)
+    uz_n = jnp.where(pole, jnp.sign(uz) * c, uz_g)
+    norm = lax.rsqrt(ux_n * ux_n + uy_n * uy_n + uz_n * uz_n)  # keep unit length in float32
+    return ux_n * norm, uy_n * norm, uz_n * norm
+
+
+class _Lanes(eqx.Module):
+    photon: Array  # int32 photon index
+    seed: Array  # uint32 photon seed
+    step: Array  # int32 steps taken by this photon
+    z: Array  # depth in mean free paths
+    ux: Array
+    uy: Array
+    uz: Array
+    m: Array  # int32 interactions so far
+    active: Array  # bool
+    # ending recorded during the current block
+    done: Array
+    code: Array
+    exit_cos: Array  # cos(theta) of the exit direction in air
+    exit_phi: Array  # azimuth of the exit direction, radians in [0, pi]
+
+
+def walk(config: Walk, tau: Array, n: Array, nu_in: Array, phase: AbstractPhase, key: Array, kappa: Array) -> WalkTally:
+    """Follow the photons; see the module docstring. Jit with eqx.filter_jit."""
+    dtype = config.dtype
+    tau, n, nu_in, kappa = (jnp.asarray(x, dtype) for x in (tau, n, nu_in, kappa))
+    phase = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), phase)
+    one = jnp.ones((), dtype)
+    word = _rng.key_word(key)
+    K = config.n_steps
+    N = config.n_photons
+    beam = ballistic(tau, n, nu_in)
+    sin_t = jnp.sqrt(jnp.maximum(1 - beam.nu_t * beam.nu_t, 0))
+    q = 1 - kappa
+
+    grid = config.grid
+    if grid is not None:
+        theta_edges = jnp.asarray(grid.theta_edges, dtype)
+        phi_edges = jnp.radians(jnp.asarray(grid.phi_edges, dtype))
+        n_theta, n_phi = len(grid.theta_edges) - 1, len(grid.phi_edges) - 1
+
+    def start(lanes: _Lanes, take: Array, photon: Array) -> _Lanes:
+        """Begin photons in lanes ``take``: forced first collision, then scatter."""
+        seed = _rng.photon_seed(word, photon)
+        zero = jnp.zeros_like(photon)
+        u, u_cos, u_azimuth = _rng.uniforms(seed, zero, 3, dtype)
+        forward = u < beam.p_forward
+        v = jnp.where(forward, u / beam.p_forward, (u - beam.p_forward) / (1 - beam.p_forward))
+        depth = -jnp.log1p(v * beam.expm1_neg_pass) * beam.nu_t  # along z, in mfp
+        z = jnp.clip(jnp.where(forward, depth, tau - depth), 0, tau)
+        uz0 = jnp.where(forward, beam.nu_t, -beam.nu_t)
+        ux0 = jnp.broadcast_to(sin_t, uz0.shape)
+        ux, uy, uz = _scatter(
+            phase, ux0, jnp.zeros_like(uz0), uz0,
+            u_cos, u_azimuth, config.track_azimuth,
+        )
+        pick = lambda new, old: jnp.where(take, new, old)
+        return eqx.tree_at(
+            lambda s: (s.photon, s.seed, s.step, s.z, s.ux, s.uy, s.uz, s.m, s.active),
+            lanes,
+            (
+                pick(photon, lanes.photon), pick(seed, lanes.seed), pick(zero, lanes.step),
+                pick(z, lanes.z), pick(ux, lanes.ux), pick(uy, lanes.uy), pick(uz, lanes.uz),
+                pick(zero + 1, lanes.m), lanes.active | take,
+            ),
+        )
+
+    def step(lanes: _Lanes) -> _Lanes:
+        """One interaction or one face hit for every active lane."""
+        k = lanes.step
+        # counter 0 belongs to the forced first collision
+        u_path, u_cos, u_azimuth, u_face = _rng.uniforms(lanes.seed, k + 1, 4, dtype)
+        s = -jnp.log(u_path)
+        uz = lanes.uz
+        nu = jnp.abs(uz)
+        nu_out = cos_snell(nu, n, one)
+        tir = nu_out <= 0
+        # the path unfolded through the mirrors of both faces (exact when tir;
+        # the identity when the free path ends inside the slab)
+        period = 2 * tau
+        unfolded = jnp.mod(lanes.z + s * uz, period)
+        mirrored = unfolded > tau
+        z_fold = jnp.where(mirrored, period - unfolded, unfolded)
+        going_down = uz > 0
+        to_face = jnp.where(going_down, tau - lanes.z, lanes.z)
+        hit = (s * nu >= to_face) & ~tir
+        # interaction (no face hit, or a folded path beyond the critical angle)
+        uz_in = jnp.where(mirrored, -uz, uz)
+        sx, sy, sz = _scatter(
+            phase, lanes.ux, lanes.uy, uz_in,
+            u_cos, u_azimuth, config.track_azimuth,
+        )
+        # face hit: reflect with probability R_F, else leave
+        r_face = fresnel_r(nu, n, one)
+        reflect = u_face < r_face
+        leave = lanes.active & hit & ~reflect
+        z_face = jnp.where(going_down, tau, jnp.zeros_like(tau))
+        z_new = jnp.where(hit, z_face, jnp.clip(z_fold, 0, tau))
+        ux_new = jnp.where(hit, lanes.ux, sx)
+        uy_new = jnp.where(hit, lanes.uy, sy)
+        uz_new = jnp.where(hit, -uz, sz)
+        m_new = lanes.m + jnp.where(hit, 0, 1)
+        k_new = k + 1
+        capped = lanes.active & ~leave & (k_new >= K)
+        ended = leave | capped
+        code = jnp.where(leave, jnp.where(going_down, BACK, FRONT), INSIDE)
+        # exit direction in air: tangential components scale by n (Snell)
+        exit_phi = jnp.arctan2(jnp.abs(lanes.uy), lanes.ux) if config.track_azimuth else jnp.zeros_like(nu)
+        keep = lambda new, old: jnp.where(lanes.active, new, old)
+        return eqx.tree_at(
+            lambda s: (s.step, s.z, s.ux, s.uy, s.uz, s.m, s.active, s.done, s.code, s.exit_cos, s.exit_phi),
+            lanes,
+            (
+                keep(k_new, k), keep(z_new, lanes.z), keep(ux_new, lanes.ux), keep(uy_new, lanes.uy),
+                keep(uz_new, uz), keep(m_new, lanes.m), lanes.active & ~ended,
+                lanes.done | ended, jnp.where(ended, code, lanes.code),
+                jnp.where(ended, nu_out, lanes.exit_cos), jnp.where(ended, exit_phi, lanes.exit_phi),
+            ),
+        )
+
+    def record(lanes: _Lanes, tallies):
+        """Add the endings of this block to the tallies and clear them."""
+        counts, ang, ang_sq, steps = tallies
+        hits = lanes.done.astype(jnp.int32)
+        counts = counts.at[lanes.code, lanes.m].add(hits)
+        steps = steps + jnp.sum(jnp.where(lanes.done, lanes.step, 0).astype(dtype))
+        if grid is not None:
+            left = lanes.done & (lanes.code != INSIDE)
+            theta = jnp.degrees(jnp.arccos(jnp.clip(lanes.exit_cos, 0, 1)))
+            it = jnp.clip(jnp.searchsorted(theta_edges, theta, side="right") - 1, 0, n_theta - 1)
+            ip = jnp.clip(jnp.searchsorted(phi_edges, lanes.exit_phi, side="right") - 1, 0, n_phi - 1)
+            inside_grid = (theta >= theta_edges[0]) & (theta <= theta_edges[-1])
+            if config.track_azimuth:
+                inside_grid &= (lanes.exit_phi >= phi_edges[0]) & (lanes.exit_phi <= phi_edges[-1])
+            w = jnp.where(left & inside_grid, jnp.power(q, lanes.m.astype(dtype)), 0)
+            face = jnp.where(lanes.code == BACK, 1, 0)
+            ang = ang.at[face, it, ip].add(w)
+            ang_sq = ang_sq.at[face, it, ip].add(w * w)
+        lanes = eqx.tree_at(lambda s: s.done, lanes, jnp.zeros_like(lanes.done))
+        return lanes, (counts, ang, ang_sq, steps)
+
+    def block(carry):
+        lanes, next_photon, tallies = carry
+        idle = ~lanes.active
+        rank = jnp.cumsum(idle, dtype=jnp.int32) - 1
+        photon = next_photon + rank
+        take = idle & (photon < N)
+        lanes = start(lanes, take, jnp.where(take, photon, 0))
+        next_photon = jnp.minimum(next_photon + jnp.sum(idle, dtype=jnp.int32), N)
+        lanes = lax.fori_loop(0, config.block, lambda _, s: step(s), lanes)
+        lanes, tallies = record(lanes, tallies)
+        return lanes, next_photon, tallies
+
+    width = min(config.lanes, N)
+    widths = [width]
+    while widths[-1] // _NARROWING >= _MIN_LANES:
+        widths.append(widths[-1] // _NARROWING)
+    widths.append(0)  # the last phase runs until no photon is left
+
+    def new_lanes(size):
+        zi = jnp.zeros(size, jnp.int32)
+        zf = jnp.zeros(size, dtype)
+        return _Lanes(zi, zi.astype(jnp.uint32), zi, zf, zf, zf, zf + 1, zi,
+                      zi.astype(bool), zi.astype(bool), zi, zf, zf)
+
+    if grid is not None:
+        ang = jnp.zeros((2, n_theta, n_phi), dtype)
+        ang_sq = jnp.zeros((2, n_theta, n_phi), dtype)
+    else:
+        ang = ang_sq = jnp.zeros((), dtype)
+    tallies = (jnp.zeros((3, K + 2), jnp.int32), ang, ang_sq, jnp.zeros((), dtype))
+    lanes = new_lanes(widths[0])
+    next_photon = jnp.zeros((), jnp.int32)
+    for i, size in enumerate(widths[:-1]):
+        narrower = widths[i + 1]
+        cond = lambda c, narrower=narrower: (c[1] < N) | (jnp.sum(c[0].active, dtype=jnp.int32) > narrower)
+        lanes, next_photon, tallies = lax.while_loop(cond, block, (lanes, next_photon, tallies))
+        if narrower:
+            # gather the (at most `narrower`) active lanes into a narrower array
+            count = jnp.sum(lanes.active, dtype=jnp.int32)
+            (idx,) = jnp.nonzero(lanes.active, size=narrower, fill_value=0)
+            lanes = jax.tree_util.tree_map(lambda a: a[idx], lanes)
+            lanes = eqx.tree_at(lambda s: s.active, lanes, lanes.active & (jnp.arange(narrower) < count))
+    counts, ang, ang_sq, steps = tallies
+    return WalkTally(
+        counts, ang if grid is not None else None, ang_sq if grid is not None else None,
+        beam.weight, beam.R_specular, beam.T_direct, steps,
+    )
