@@ -5,7 +5,7 @@ import jax as _jax
 # vsjax computes in float64 unless asked for float32 (see README, Conventions)
 _jax.config.update("jax_enable_x64", True)
 
-from ._estimate import Estimate as Estimate, forward as forward, integrals as integrals
+from ._estimate import Estimate as Estimate, forward as forward, forward_batch as forward_batch, integrals as integrals
 from ._interface import AbstractFace as AbstractFace, Smooth as Smooth, cos_snell as cos_snell, fresnel_r as fresnel_r
 from ._phase import (
     AbstractPhase as AbstractPhase,

@@ -18,8 +18,6 @@ depend on kappa, any number of kappa values, and d/dkappa, reuse one walk.
 """
 
 import math
-from dataclasses import dataclass, field
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -130,8 +128,12 @@ def estimate(tally: WalkTally, kappa: Array, config: Walk) -> Estimate:
 _jit_walk = eqx.filter_jit(walk)
 
 
+_jit_walk_batch = eqx.filter_jit(eqx.filter_vmap(walk, in_axes=(None, 0, 0, 0, 0, None, 0)))
+
+
 def _phase_for(g, gamma) -> AbstractPhase:
-    if gamma is None or float(gamma) == 1.5:
+    """Henyey-Greenstein where Gamma = 3/2 (cheaper to sample), else the generalized form."""
+    if gamma is None or bool(np.all(np.asarray(gamma) == 1.5)):
         return HenyeyGreenstein(g)
     return GeneralizedHG(g, gamma)
 
@@ -146,6 +148,14 @@ def check_forward_args(thickness, n, mu, kappa, g, gamma, incidence, photons, st
     check_range("incidence", incidence, 0, 90, high_open=True)
     check_count("photons", photons)
     check_count("steps", steps)
+
+
+def _walk_config(photons, steps, lanes, grid, incidence, precision, front, back) -> Walk:
+    return Walk(
+        n_photons=photons, n_steps=steps, lanes=lanes, grid=grid,
+        track_azimuth=grid is not None and bool(np.any(np.asarray(incidence) > 0)),
+        precision=precision, front=front, back=back,
+    )
 
 
 def forward(
@@ -177,13 +187,62 @@ def forward(
     **Returns:** an `Estimate`.
     """
     check_forward_args(thickness, n, mu, kappa, g, gamma, incidence, photons, steps)
-    config = Walk(
-        n_photons=photons, n_steps=steps, lanes=lanes, grid=grid,
-        track_azimuth=grid is not None and incidence > 0, precision=precision, front=front, back=back,
-    )
+    config = _walk_config(photons, steps, lanes, grid, incidence, precision, front, back)
     dtype = config.dtype
     tau = jnp.asarray(thickness / mu, dtype)
     nu_in = jnp.asarray(math.cos(math.radians(incidence)), dtype)
     phase = _phase_for(jnp.asarray(g, dtype), jnp.asarray(gamma, dtype))
     tally = _jit_walk(config, tau, jnp.asarray(n, dtype), nu_in, phase, jax.random.key(seed), jnp.asarray(kappa, dtype))
     return estimate(tally, kappa, config)
+
+
+CASE_FIELDS = ("thickness", "n", "mu", "kappa", "g", "gamma", "incidence")
+
+
+def forward_batch(
+    cases: list[dict],
+    *,
+    photons: int = 100_000,
+    steps: int = 2000,
+    seed: int = 0,
+    precision: str = "float64",
+    grid: AngularGrid | None = None,
+    lanes: int = 16384,
+    front=Smooth(),
+    back=Smooth(),
+) -> list[Estimate]:
+    """Many forward models in one compiled, vectorised call (common random numbers).
+
+    **Arguments:** `cases`, a list of dicts with the keys of `forward`'s physical
+    arguments (`gamma` defaults to 1.5, `incidence` to 0); the rest as in `forward`,
+    shared by all cases.  Cases of one phase-function type share one compilation.
+
+    **Returns:** one `Estimate` per case, in order.
+    """
+    if not cases:
+        return []
+    full = []
+    for i, case in enumerate(cases):
+        unknown = set(case) - set(CASE_FIELDS)
+        if unknown:
+            raise ValueError(f"case {i}: unknown keys {sorted(unknown)}; allowed: {list(CASE_FIELDS)}")
+        c = {"gamma": 1.5, "incidence": 0.0, **case}
+        missing = [k for k in CASE_FIELDS if k not in c]
+        if missing:
+            raise ValueError(f"case {i}: missing {missing}")
+        try:
+            check_forward_args(*(c[k] for k in CASE_FIELDS), photons, steps)
+        except ValueError as err:
+            raise ValueError(f"case {i}: {err}") from None
+        full.append(c)
+    col = {k: np.asarray([c[k] for c in full], dtype=float) for k in CASE_FIELDS}
+    config = _walk_config(photons, steps, lanes, grid, col["incidence"], precision, front, back)
+    dtype = config.dtype
+    tau = jnp.asarray(col["thickness"] / col["mu"], dtype)
+    nu_in = jnp.asarray(np.cos(np.radians(col["incidence"])), dtype)
+    phase = _phase_for(jnp.asarray(col["g"], dtype), jnp.asarray(col["gamma"], dtype))
+    kappa = jnp.asarray(col["kappa"], dtype)
+    tally = _jit_walk_batch(config, tau, jnp.asarray(col["n"], dtype), nu_in, phase, jax.random.key(seed), kappa)
+    return [
+        estimate(jax.tree_util.tree_map(lambda x: x[i], tally), kappa[i], config) for i in range(len(full))
+    ]

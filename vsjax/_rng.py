@@ -71,3 +71,15 @@ def uniforms(seed: Array, step: Array, count: int, dtype) -> tuple[Array, ...]:
         x = hash32(x + jnp.uint32(_GOLDEN))
         out.append(_to_unit(x, dtype))
     return tuple(out)
+
+
+def threefry_uniforms(key: Array, photon: Array, step: Array, count: int, dtype) -> tuple[Array, ...]:
+    """The same protocol from JAX's threefry generator (fold_in by photon, then
+    step): slower, and independent of the hash above, so the two cross-check."""
+
+    def one(p, s):
+        k = jax.random.fold_in(jax.random.fold_in(key, p), s)
+        return jax.random.uniform(k, (count,), dtype=dtype, minval=jnp.finfo(dtype).tiny)
+
+    u = jax.vmap(one)(jnp.ravel(photon), jnp.ravel(step))
+    return tuple(u[:, i].reshape(photon.shape) for i in range(count))

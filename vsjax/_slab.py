@@ -36,8 +36,8 @@ def check_range(name: str, x, low=-math.inf, high=math.inf, low_open=False, high
     hi_ok = v < high if high_open else v <= high
     if not np.all(np.isfinite(v) & lo_ok & hi_ok):
         bad = v[~(np.isfinite(v) & lo_ok & hi_ok)].ravel()[0]
-        lo = f"{'(' if low_open else '['}{low:g}"
-        hi = f"{high:g}{')' if high_open else ']'}"
+        lo = f"{'(' if low_open or low == -math.inf else '['}{low:g}"
+        hi = f"{high:g}{')' if high_open or high == math.inf else ']'}"
         raise ValueError(f"{name} = {bad:g} is outside the allowed range {lo}, {hi}")
 
 

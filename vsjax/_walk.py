@@ -106,6 +106,7 @@ class Walk(eqx.Module):
     grid: AngularGrid | None = None
     track_azimuth: bool = False
     precision: str = "float64"
+    generator: str = "hash"
     front: Smooth = Smooth()
     back: Smooth = Smooth()
 
@@ -116,6 +117,8 @@ class Walk(eqx.Module):
                 raise ValueError(f"{name} = {v!r} must be an integer >= 1")
         if self.precision not in ("float32", "float64"):
             raise ValueError(f"precision = {self.precision!r} must be 'float32' or 'float64'")
+        if self.generator not in ("hash", "threefry"):
+            raise ValueError(f"generator = {self.generator!r} must be 'hash' or 'threefry'")
         for name, face in (("front", self.front), ("back", self.back)):
             if not isinstance(face, Smooth):
                 raise ValueError(f"{name}: only Smooth faces are implemented, got {face!r}")
@@ -137,6 +140,8 @@ Walk.__init__.__doc__ = """**Arguments:**
 - `track_azimuth`: follow the azimuth (needed for angular tallies at oblique
   incidence; at normal incidence the tallies are azimuth-averaged).
 - `precision`: "float32" or "float64" arithmetic in the walk.
+- `generator`: "hash" (fast counter hash, `_rng.py`) or "threefry" (JAX's
+  generator, slower; for cross-checks of the streams).
 """
 
 
@@ -233,6 +238,12 @@ def walk(config: Walk, tau: Array, n: Array, nu_in: Array, phase: AbstractPhase,
     phase = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), phase)
     one = jnp.ones((), dtype)
     word = _rng.key_word(key)
+
+    def draw(seed, photon, counter, count):
+        if config.generator == "threefry":
+            return _rng.threefry_uniforms(key, photon, counter, count, dtype)
+        return _rng.uniforms(seed, counter, count, dtype)
+
     K = config.n_steps
     N = config.n_photons
     beam = ballistic(tau, n, nu_in)
@@ -249,7 +260,7 @@ def walk(config: Walk, tau: Array, n: Array, nu_in: Array, phase: AbstractPhase,
         """Begin photons in lanes ``take``: forced first collision, then scatter."""
         seed = _rng.photon_seed(word, photon)
         zero = jnp.zeros_like(photon)
-        u, u_cos, u_azimuth = _rng.uniforms(seed, zero, 3, dtype)
+        u, u_cos, u_azimuth = draw(seed, photon, zero, 3)
         forward = u < beam.p_forward
         v = jnp.where(forward, u / beam.p_forward, (u - beam.p_forward) / (1 - beam.p_forward))
         depth = -jnp.log1p(v * beam.expm1_neg_pass) * beam.nu_t  # along z, in mfp
@@ -275,7 +286,7 @@ def walk(config: Walk, tau: Array, n: Array, nu_in: Array, phase: AbstractPhase,
         """One interaction or one face hit for every active lane."""
         k = lanes.step
         # counter 0 belongs to the forced first collision
-        u_path, u_cos, u_azimuth, u_face = _rng.uniforms(lanes.seed, k + 1, 4, dtype)
+        u_path, u_cos, u_azimuth, u_face = draw(lanes.seed, lanes.photon, k + 1, 4)
         s = -jnp.log(u_path)
         uz = lanes.uz
         nu = jnp.abs(uz)
