@@ -111,10 +111,10 @@ def estimate(tally: WalkTally, kappa: Array, config: Walk) -> Estimate:
     )
     angular = {}
     if config.grid is not None:
-        omega = jnp.asarray(config.grid.projected_solid_angle(), tally.weight.dtype)
+        omega = jnp.asarray(config.grid.projected_solid_angle(), tally.weight.dtype)[None]
         s1, s2 = tally.angular / N, tally.angular_sq / N
         if not config.track_azimuth:  # azimuth-averaged: every exit sits in phi bin 0
-            s1, s2, omega = s1[..., :1], s2[..., :1], jnp.sum(omega, axis=1, keepdims=True)
+            s1, s2, omega = s1[..., :1], s2[..., :1], jnp.sum(omega, axis=2, keepdims=True)
         err = jnp.sqrt(jnp.maximum(s2 - s1 * s1, 0) / max(N - 1, 1))
         shape = tally.angular.shape
         f = jnp.broadcast_to(tally.weight * s1 / omega, shape)

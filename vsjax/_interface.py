@@ -16,14 +16,12 @@ import jax.numpy as jnp
 from jax import Array
 
 
-def _sin2_transmitted(nu_i: Array, n_i: Array, n_t: Array) -> Array:
-    ratio = n_i / n_t
-    return ratio * ratio * (1 - nu_i * nu_i)
-
-
 def cos_snell(nu_i: Array, n_i: Array, n_t: Array) -> Array:
     """Cosine of the refracted direction (Snell's law); 0 beyond the critical angle."""
-    cos2 = 1 - _sin2_transmitted(nu_i, n_i, n_t)
+    ratio2 = (n_i / n_t) ** 2
+    # 1 - ratio2 (1 - nu^2) written so that matched indices give nu exactly
+    # (no cancellation: sqrt(nu * nu) == nu in IEEE arithmetic)
+    cos2 = (1 - ratio2) + ratio2 * nu_i * nu_i
     tir = cos2 <= 0
     # double where: keep sqrt's derivative finite in the branch that is not used
     return jnp.where(tir, 0, jnp.sqrt(jnp.where(tir, 1, cos2)))

@@ -179,8 +179,8 @@ def ballistic(tau: Array, n: Array, nu_in: Array) -> Ballistic:
     r_out = fresnel_r(nu_in, one, n)
     nu_t = cos_snell(nu_in, one, n)
     r_in = fresnel_r(nu_t, n, one)
-    em1 = jnp.expm1(-tau / nu_t)  # e - 1, accurate for tiny tau
-    e = 1 + em1
+    e = jnp.exp(-tau / nu_t)
+    em1 = jnp.expm1(-tau / nu_t)  # e - 1, kept apart: accurate for tiny tau
     rho = r_in * r_in * e * e
     into = 1 - r_out
     t_direct = into * e * (1 - r_in) / (1 - rho)
@@ -397,7 +397,7 @@ def walk(config: Walk, tau: Array, n: Array, nu_in: Array, phase: AbstractPhase,
             count = jnp.sum(lanes.active, dtype=jnp.int32)
             (idx,) = jnp.nonzero(lanes.active, size=narrower, fill_value=0)
             lanes = jax.tree_util.tree_map(lambda a: a[idx], lanes)
-            lanes = eqx.tree_at(lambda s: s.active, lanes, lanes.active & (jnp.arange(narrower) < count))
+            lanes = eqx.tree_at(lambda s: s.active, lanes, lanes.active & (jnp.arange(narrower, dtype=jnp.int32) < count))
     counts, ang, ang_sq, steps = tallies
     return WalkTally(
         counts, ang if grid is not None else None, ang_sq if grid is not None else None,
