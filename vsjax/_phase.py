@@ -75,17 +75,22 @@ a truncated exponential on ``[-l, l]``.  With
 * Inverse CDF: with :math:`\tau = w/\ell \in [-1, 1]` and
   :math:`x = \alpha\ell`, ``tau`` has density :math:`\propto e^{-x\tau}` and
   :math:`u = P(T \ge \tau)`, so
-  :math:`\tau = 1 - \log(1 + u\,\mathrm{expm1}(2x))/x`.  For ``x <= 0`` this
-  is written :math:`\tau = 1 - 2u\,E(2x)\,\Lambda(r)` with
-  :math:`E(z) = \mathrm{expm1}(z)/z`, :math:`r = u\,\mathrm{expm1}(2x)` and
-  :math:`\Lambda(r) = \log(1+r)/r`; ``x > 0`` uses the mirror identity
-  :math:`\tau(x, u) = -\tau(-x, 1-u)`, so ``expm1`` never overflows.  Then
-  :math:`c = g - (1-g^2)\,(\mathrm{atanh}\,g/g)\,E(\ell\tau)\,\tau`.  At
-  ``gamma = 1`` (``x = 0``) this is ``tau = 1 - 2u``; at ``g = 0`` it is
-  ``c = 2u - 1`` bit for bit.
+  :math:`\tau = 1 - \log(1 + u\,\mathrm{expm1}(2x))/x` (this is the
+  textbook ``t^(-1/alpha)`` in other clothes).  For ``x <= 0`` the quotient
+  is :math:`h = 1 - \tau = 2u\,E(2x)\,\Lambda(r)` with
+  :math:`E(z) = \mathrm{expm1}(z)/z`, :math:`r = u\,\mathrm{expm1}(2x)`,
+  :math:`\Lambda(r) = \log(1+r)/r` (no division by ``x``; exact at
+  ``gamma = 1``, where ``tau = 1 - 2u``); ``x > 0`` uses the mirror identity
+  :math:`\tau(x, u) = -\tau(-x, 1-u)`, so ``expm1`` never overflows.  From
+  ``s = (1-g^2) e^(l tau)`` and :math:`e^\ell = (1+g)/(1-g)`:
+  :math:`1 - c = (1-g)^2\,(\mathrm{atanh}\,g/g)\,(1+\tau)\,E(\ell(1+\tau))`
+  and :math:`1 + c = (1+g)^2\,(\mathrm{atanh}\,g/g)\,(1-\tau)\,E(-\ell(1-\tau))`,
+  products of non-negative factors, so ``c`` is formed from whichever is
+  below 1 without cancellation, and ``u = 0, 1`` give ``c = -1, +1``
+  exactly.  At ``g = 0`` this is ``c = 2u - 1`` bit for bit.
 
-Each "relative" function (``atanh(g)/g``, ``sinhc``-type ``F~``, ``E``,
-``Lambda``) is evaluated by its Taylor series near its removable
+Each "relative" function (``atanh(g)/g``, ``F~``, ``E``, ``Lambda``) is
+evaluated by its Taylor series near its removable
 singularity and by the closed form elsewhere, with the "double where" trick:
 the argument of the unused branch is replaced by a safe value, so neither
 value nor gradient ever sees 0/0 (a ``jnp.where`` alone would still
@@ -153,13 +158,16 @@ _LOG_SINHC_COEFFS = tuple(
 _EXPREL_SERIES_MAX = 0.5
 _EXPREL_COEFFS = tuple(1.0 / math.factorial(n + 1) for n in range(15))
 
-# Lambda(r) = log(1 + r)/r for r in (-1, 0]: series sum (-r)^n/(n+1) (16 terms)
-# for |r| below this (truncation 0.1^16/17 < 1e-17) ...
+# Truncated-exponential quantile, h = log(1 + r)/z with r = q expm1(2z) in
+# (-1, 0]: for |r| below this, h = 2 q E(2z) Lambda(r) with Lambda(r) =
+# log(1 + r)/r by its series sum (-r)^n/(n+1) (16 terms, truncation
+# 0.1^16/17 < 1e-17); this covers z -> 0 (gamma -> 1 or g -> 0), where the
+# quotient by z is 0/0.  Above it |2z| > 0.1 and the quotient is safe.
 _LOG1P_REL_SERIES_MAX = 0.1
 _LOG1P_REL_COEFFS = tuple((-1.0) ** n / (n + 1) for n in range(16))
-# ... and for r below -this, log(1 + r) is taken as log(p + q e^(2z)) from its
-# two positive parts (1 + r formed as a sum would cancel when r -> -1, i.e. for
-# u near the end of (0, 1) opposite to the peak, with |alpha l| large).
+# For r below -this, log(1 + r) is log(p + q e^(2z)) from its two positive
+# parts: 1 + r formed as a sum cancels when r -> -1 (u near the end of (0, 1)
+# away from the peak, with |alpha l| large); log1p is used in between.
 _LOG1P_REL_DIRECT_MIN = 0.5
 
 # Bisection bracket of ghg_g_for_mean_cosine is |g| <= 1 - this many ulps of 1,
@@ -237,33 +245,21 @@ def _log_sinhc_over_sq(x: Array) -> Array:
     return jnp.where(small, _horner(_LOG_SINHC_COEFFS, x_small * x_small), direct)
 
 
-def _log1p_rel(r: Array, p: Array, q: Array, two_z: Array) -> Array:
-    """Lambda(r) = log(1 + r)/r for r = q expm1(2z) in (-1, 0], p = 1 - q.
-
-    Where r is close to -1, log(1 + r) is evaluated as
-    log(p + q e^(2z)) = logaddexp(log p, log q + 2z) from its positive parts;
-    there q > 1/2, and p = 0 (u exactly 0 or 1) is handled through log p = -inf.
-    """
-    small = jnp.abs(r) < _LOG1P_REL_SERIES_MAX
-    far = r < -_LOG1P_REL_DIRECT_MIN
-    r_big = jnp.where(small, _const(-_LOG1P_REL_DIRECT_MIN, r), r)
-    near_form = _log1p(jnp.where(far, jnp.zeros_like(r), r_big)) / r_big
-    one = jnp.ones_like(r)
-    p_pos = far & (p > 0)
-    log_p = jnp.where(p_pos, jnp.log(jnp.where(p_pos, p, one)), jnp.full_like(r, -jnp.inf))
-    log_q = jnp.log(jnp.where(far, q, one))
-    far_form = jnp.logaddexp(log_p, log_q + two_z) / r_big
-    r_small = jnp.where(small, r, jnp.zeros_like(r))
-    series = _horner(_LOG1P_REL_COEFFS, r_small)
-    return jnp.where(small, series, jnp.where(far, far_form, near_form))
+def _log1p_rel_series(r: Array) -> Array:
+    """Lambda(r) = log(1 + r)/r by its Taylor series (|r| < 0.1 only)."""
+    return _horner(_LOG1P_REL_COEFFS, r)
 
 
-def _trunc_exp_quantile(x: Array, u: Array) -> Array:
-    """tau in [-1, 1] with density ~ exp(-x tau) and u = P(T >= tau).
+def _trunc_exp_quantile(x: Array, u: Array) -> tuple[Array, Array]:
+    """Quantile of tau in [-1, 1] with density ~ exp(-x tau), u = P(T >= tau).
 
-    tau = 1 - log(1 + u expm1(2x)) / x, written without dividing by x and,
-    through tau(x, u) = -tau(-x, 1 - u), with expm1 of a non-positive
-    argument only.
+    tau = 1 - log(1 + u expm1(2x)) / x.  Through tau(x, u) = -tau(-x, 1 - u)
+    it is evaluated with z = -|x| <= 0 only (expm1(2z) in (-1, 0], no
+    overflow), as tau = sigma (1 - h), sigma = sign of the end nearer u's
+    end, h = log(1 + r)/z in [0, 2], r = q expm1(2z) and q the matching
+    one of u, 1 - u.  For |r| < 0.1 (which includes x -> 0) h is written
+    h = 2 q E(2z) Lambda(r), with no division by z.  Returns
+    (1 + tau, 1 - tau), each formed without cancellation at its own end.
     """
     nonpos = x <= 0
     z = jnp.where(nonpos, x, -x)  # -|x|, with derivative +-1 also at x = 0
@@ -272,9 +268,27 @@ def _trunc_exp_quantile(x: Array, u: Array) -> Array:
     p = jnp.where(nonpos, one - u, u)
     two_z = 2 * z
     r = q * jnp.expm1(two_z)  # in (-1, 0]
-    tau = one - 2 * q * _exprel(two_z) * _log1p_rel(r, p, q, two_z)
-    tau = jnp.where(nonpos, tau, -tau)
-    return jnp.clip(tau, -one, one)
+
+    small = jnp.abs(r) < _LOG1P_REL_SERIES_MAX
+    h_small = 2 * q * _exprel(two_z) * _log1p_rel_series(jnp.where(small, r, jnp.zeros_like(r)))
+    # |r| >= 0.1 implies |2z| > 0.1: dividing by z is safe there.
+    z_big = jnp.where(small, -one, z)
+    far = r < -_LOG1P_REL_DIRECT_MIN
+    log1p_near = _log1p(jnp.where(far | small, -_const(0.5, r), r))
+    # 1 + r = p + q e^(2z) from positive parts; there q > 1/2, and p = 0
+    # (u at an end) gives log p = -inf, i.e. exactly h = 2.
+    p_pos = far & (p > 0)
+    log_p = jnp.where(p_pos, jnp.log(jnp.where(p_pos, p, one)), jnp.full_like(r, -jnp.inf))
+    log_q = jnp.log(jnp.where(far, q, one))
+    log1p_far = jnp.logaddexp(log_p, log_q + two_z)
+    h_big = jnp.where(far, log1p_far, log1p_near) / z_big
+    h = jnp.where(small, h_small, h_big)
+    h = jnp.where(p == 0, 2 * one, h)  # u at the far end: tau = -sigma exactly
+    h = jnp.clip(h, 0 * one, 2 * one)
+    # tau = sigma (1 - h): sigma = +1 (x <= 0) gives 1 - tau = h.
+    one_plus_tau = jnp.where(nonpos, 2 - h, h)
+    one_minus_tau = jnp.where(nonpos, h, 2 - h)
+    return one_plus_tau, one_minus_tau
 
 
 def _s_stable(c: Array, g: Array) -> Array:
@@ -307,9 +321,13 @@ def _ghg_sample(u: Array, g: Array, gamma: Array) -> Array:
     alpha = gamma - 1
     atanhc = _atanhc(g)
     ell = 2 * g * atanhc
-    tau = _trunc_exp_quantile(alpha * ell, u)
+    one_plus_tau, one_minus_tau = _trunc_exp_quantile(alpha * ell, u)
     one = jnp.ones_like(u)
-    c = g - (one - g) * (one + g) * atanhc * _exprel(ell * tau) * tau
+    # 1 -+ c = (1 -+ g)^2 (atanh g / g) (1 +- tau) E(+-l (1 +- tau)): products of
+    # non-negative factors, so each is exact to a few ulps near its own end.
+    one_minus_c = (one - g) ** 2 * atanhc * one_plus_tau * _exprel(ell * one_plus_tau)
+    one_plus_c = (one + g) ** 2 * atanhc * one_minus_tau * _exprel(-ell * one_minus_tau)
+    c = jnp.where(one_minus_c < one, one - one_minus_c, one_plus_c - one)
     return jnp.clip(c, -one, one)
 
 
@@ -368,7 +386,7 @@ def ghg_g_for_mean_cosine(mean_cosine: ArrayLike, gamma: ArrayLike) -> Array:
 
     mu, dmu_dg = jax.jvp(lambda g: ghg_mean_cosine(g, gamma), (g0,), (jnp.ones_like(g0),))
     dmu_dg = jnp.maximum(dmu_dg, _const(finfo.tiny, g0))  # mu is increasing in g
-    g1 = jnp.clip(g0 - (mu - m) / dmu_dg, lo, hi)
+    g1 = jnp.clip(g0 - (mu - m) / dmu_dg, -g_max, g_max)
 
     reachable = (m_s > ghg_mean_cosine(-g_max, gamma_s)) & (m_s < ghg_mean_cosine(g_max, gamma_s))
     return jnp.where(reachable, g1, jnp.full_like(g1, jnp.nan))
@@ -393,6 +411,10 @@ class AbstractPhase(eqx.Module):
     @abc.abstractmethod
     def mean_cosine(self) -> Array:
         """<c> = int c p(c) dc."""
+
+    def log_pdf(self, c: ArrayLike) -> Array:
+        """log pdf(c); subclasses override it where pdf alone under/overflows."""
+        return jnp.log(self.pdf(c))
 
 
 class Isotropic(AbstractPhase):
@@ -461,11 +483,16 @@ class GeneralizedHG(AbstractPhase):
         dtype = _float_dtype(self.g, self.gamma) if dtype is None else dtype
         return jnp.asarray(self.g, dtype), jnp.asarray(self.gamma, dtype)
 
-    def pdf(self, c: ArrayLike) -> Array:
+    def log_pdf(self, c: ArrayLike) -> Array:
+        """log pdf(c), finite where pdf itself underflows (e.g. float32,
+        gamma = 10, g = 0.999 away from the peak)."""
         g, gamma = self._params()
         one = jnp.ones((), g.dtype)
         c = jnp.clip(jnp.asarray(c, g.dtype), -one, one)
-        return jnp.exp(_ghg_log_pdf(c, g, gamma))
+        return _ghg_log_pdf(c, g, gamma)
+
+    def pdf(self, c: ArrayLike) -> Array:
+        return jnp.exp(self.log_pdf(c))
 
     def sample(self, u: ArrayLike) -> Array:
         u = jnp.asarray(u, _float_dtype(u))

@@ -191,17 +191,42 @@ def ballistic(tau: Array, n: Array, nu_in: Array) -> Ballistic:
     return Ballistic(r_spec, t_direct, weight, nu_t, p_forward, em1)
 
 
+def _sin_half_pi(x):
+    """sin(x) for |x| <= pi/2: Taylor polynomial in Horner form, truncation error
+    below 7e-10 (float32, to x^13) and 1.3e-16 (float64, to x^19)."""
+    x2 = x * x
+    p = jnp.ones_like(x)
+    for k in range(6 if x.dtype == jnp.float32 else 9, 0, -1):
+        p = 1 - x2 / ((2 * k) * (2 * k + 1)) * p
+    return x * p
+
+
+def cos_2pi(u):
+    """cos(2 pi u) for u in [0, 1].
+
+    NOTE: jnp.cos costs about as much as the rest of a step on the CPU (it is
+    not vectorised there); reduced to |x| <= pi/2 a polynomial is exact to
+    rounding and several times faster.  cos(2 pi u) = -sin(2 pi (1/4 - |u - 1/2|)).
+    """
+    return -_sin_half_pi((2 * math.pi) * (0.25 - jnp.abs(u - 0.5)))
+
+
+def sin_2pi(u):
+    """sin(2 pi u) for u in [0, 1], as cos(2 pi (u - 1/4)) wrapped into [0, 1]."""
+    v = u - 0.25
+    return cos_2pi(jnp.where(v < 0, v + 1, v))
+
+
 def _scatter(phase: AbstractPhase, ux, uy, uz, u_cos, u_azimuth, track_azimuth: bool):
     """New direction after scattering by the phase function (3-D rotation)."""
     c = jnp.clip(phase.sample(u_cos), -1, 1)
     sin_s = jnp.sqrt(jnp.maximum(1 - c * c, 0))
-    angle = (2 * math.pi) * u_azimuth
-    cos_p = jnp.cos(angle)
+    cos_p = cos_2pi(u_azimuth)
     sin_perp = jnp.sqrt(jnp.maximum(1 - uz * uz, 0))
     if not track_azimuth:
         uz_new = jnp.clip(uz * c + sin_perp * sin_s * cos_p, -1, 1)
         return ux, uy, uz_new
-    sin_p = jnp.sin(angle)
+    sin_p = sin_2pi(u_azimuth)
     pole = jnp.abs(uz) > _NU_POLE
     safe = jnp.where(pole, 1, sin_perp)
     ux_g = sin_s * (ux * uz * cos_p - uy * sin_p) / safe + ux * c
@@ -224,11 +249,10 @@ class _Lanes(eqx.Module):
     uz: Array
     m: Array  # int32 interactions so far
     active: Array  # bool
-    # ending recorded during the current block
+    # ending recorded during the current block (a photon that left keeps its
+    # last direction inside, up to the sign of uz, until the block is recorded)
     done: Array
     code: Array
-    exit_cos: Array  # cos(theta) of the exit direction in air
-    exit_phi: Array  # azimuth of the exit direction, radians in [0, pi]
 
 
 def walk(config: Walk, tau: Array, n: Array, nu_in: Array, phase: AbstractPhase, key: Array, kappa: Array) -> WalkTally:
@@ -295,7 +319,8 @@ def walk(config: Walk, tau: Array, n: Array, nu_in: Array, phase: AbstractPhase,
         # the path unfolded through the mirrors of both faces (exact when tir;
         # the identity when the free path ends inside the slab)
         period = 2 * tau
-        unfolded = jnp.mod(lanes.z + s * uz, period)
+        t = (lanes.z + s * uz) / period
+        unfolded = period * (t - jnp.floor(t))
         mirrored = unfolded > tau
         z_fold = jnp.where(mirrored, period - unfolded, unfolded)
         going_down = uz > 0
@@ -321,17 +346,14 @@ def walk(config: Walk, tau: Array, n: Array, nu_in: Array, phase: AbstractPhase,
         capped = lanes.active & ~leave & (k_new >= K)
         ended = leave | capped
         code = jnp.where(leave, jnp.where(going_down, BACK, FRONT), INSIDE)
-        # exit direction in air: tangential components scale by n (Snell)
-        exit_phi = jnp.arctan2(jnp.abs(lanes.uy), lanes.ux) if config.track_azimuth else jnp.zeros_like(nu)
         keep = lambda new, old: jnp.where(lanes.active, new, old)
         return eqx.tree_at(
-            lambda s: (s.step, s.z, s.ux, s.uy, s.uz, s.m, s.active, s.done, s.code, s.exit_cos, s.exit_phi),
+            lambda s: (s.step, s.z, s.ux, s.uy, s.uz, s.m, s.active, s.done, s.code),
             lanes,
             (
                 keep(k_new, k), keep(z_new, lanes.z), keep(ux_new, lanes.ux), keep(uy_new, lanes.uy),
                 keep(uz_new, uz), keep(m_new, lanes.m), lanes.active & ~ended,
                 lanes.done | ended, jnp.where(ended, code, lanes.code),
-                jnp.where(ended, nu_out, lanes.exit_cos), jnp.where(ended, exit_phi, lanes.exit_phi),
             ),
         )
 
@@ -343,12 +365,15 @@ def walk(config: Walk, tau: Array, n: Array, nu_in: Array, phase: AbstractPhase,
         steps = steps + jnp.sum(jnp.where(lanes.done, lanes.step, 0).astype(dtype))
         if grid is not None:
             left = lanes.done & (lanes.code != INSIDE)
-            theta = jnp.degrees(jnp.arccos(jnp.clip(lanes.exit_cos, 0, 1)))
+            # exit direction in air: Snell for the polar angle, azimuth unchanged
+            exit_cos = cos_snell(jnp.abs(lanes.uz), n, one)
+            theta = jnp.degrees(jnp.arccos(jnp.clip(exit_cos, 0, 1)))
             it = jnp.clip(jnp.searchsorted(theta_edges, theta, side="right") - 1, 0, n_theta - 1)
-            ip = jnp.clip(jnp.searchsorted(phi_edges, lanes.exit_phi, side="right") - 1, 0, n_phi - 1)
+            phi = jnp.arctan2(jnp.abs(lanes.uy), lanes.ux) if config.track_azimuth else jnp.zeros_like(theta)
+            ip = jnp.clip(jnp.searchsorted(phi_edges, phi, side="right") - 1, 0, n_phi - 1)
             inside_grid = (theta >= theta_edges[0]) & (theta <= theta_edges[-1])
             if config.track_azimuth:
-                inside_grid &= (lanes.exit_phi >= phi_edges[0]) & (lanes.exit_phi <= phi_edges[-1])
+                inside_grid &= (phi >= phi_edges[0]) & (phi <= phi_edges[-1])
             w = jnp.where(left & inside_grid, jnp.power(q, lanes.m.astype(dtype)), 0)
             face = jnp.where(lanes.code == BACK, 1, 0)
             ang = ang.at[face, it, ip].add(w)
@@ -377,8 +402,7 @@ def walk(config: Walk, tau: Array, n: Array, nu_in: Array, phase: AbstractPhase,
     def new_lanes(size):
         zi = jnp.zeros(size, jnp.int32)
         zf = jnp.zeros(size, dtype)
-        return _Lanes(zi, zi.astype(jnp.uint32), zi, zf, zf, zf, zf + 1, zi,
-                      zi.astype(bool), zi.astype(bool), zi, zf, zf)
+        return _Lanes(zi, zi.astype(jnp.uint32), zi, zf, zf, zf, zf + 1, zi, zi.astype(bool), zi.astype(bool), zi)
 
     if grid is not None:
         ang = jnp.zeros((2, n_theta, n_phi), dtype)
