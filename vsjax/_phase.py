@@ -22,6 +22,14 @@ A phase function is an :class:`AbstractPhase` (an ``equinox.Module``) with
 ``mean_cosine()``
     :math:`\langle c\rangle = \int c\,p(c)\,dc`, an array of the parameters'
     broadcast shape (a scalar for scalar parameters).
+``log_pdf(c)``
+    Concrete helper, ``log(pdf(c))`` by default; :class:`GeneralizedHG`
+    evaluates it directly, so it stays finite where ``pdf`` underflows
+    (float32, ``gamma = 10``, ``g = 0.999`` away from the peak).
+
+Module functions: ``ghg_mean_cosine(g, gamma)`` and its inverse in ``g``,
+``ghg_g_for_mean_cosine(mean_cosine, gamma)``, for comparing Gammas at a
+fixed asymmetry.
 
 Everything is ``jnp`` only: no Python branching on values, so ``jit``,
 ``vmap`` and ``grad`` (with respect to ``u`` and to the parameters) work, and
@@ -43,8 +51,8 @@ Henyey-Greenstein and :math:`\Gamma \to 0` is isotropic.  Write
 
 are 0/0 at ``g = 0``, at :math:`\alpha = 0` (``gamma = 1``) and, for the
 mean, at :math:`\alpha = 1` (``gamma = 2``); near those points they cancel
-catastrophically (in float32 ``(1+g)^(2a) - (1-g)^(2a)`` keeps no digits for
-``g ~ 1e-4``), their powers overflow float32 for ``gamma = 10``,
+catastrophically (in float32 ``(1+g)^(2a) - (1-g)^(2a)`` keeps 4 of 7 digits
+at ``g = 1e-4``, 2 at ``1e-6`` and none at ``1e-8``), their powers overflow float32 for ``gamma = 10``,
 ``g = 0.999`` (``(1-g)^-20 = 1e60``), and ``1 + g^2 - 2gc`` cancels near the
 forward peak.
 
@@ -126,8 +134,9 @@ __all__ = [
 # ---------------------------------------------------------------------------
 
 # atanh(g)/g: Taylor series (sum of g^(2k)/(2k+1), 15 terms) below this |g|.
-# Truncation there is 0.25^30/31 < 1e-19.  The quotient form is exact in value
-# but its derivative cancels like eps/g^2, i.e. ~25 ulps at the switch.
+# Truncation there is 0.25^30/31 < 1e-19.  The quotient form is accurate to an
+# ulp or two in value, but its derivative cancels like eps/g^2 (~25 ulps at the
+# switch, unbounded as g -> 0).
 _ATANHC_SERIES_MAX = 0.25
 _ATANHC_COEFFS = tuple(1.0 / (2 * k + 1) for k in range(15))
 
@@ -163,16 +172,16 @@ _EXPREL_COEFFS = tuple(1.0 / math.factorial(n + 1) for n in range(15))
 # log(1 + r)/r by its series sum (-r)^n/(n+1) (16 terms, truncation
 # 0.1^16/17 < 1e-17); this covers z -> 0 (gamma -> 1 or g -> 0), where the
 # quotient by z is 0/0.  Above it |2z| > 0.1 and the quotient is safe.
-_LOG1P_REL_SERIES_MAX = 0.1
+_QUANTILE_SERIES_MAX_R = 0.1
 _LOG1P_REL_COEFFS = tuple((-1.0) ** n / (n + 1) for n in range(16))
 # For r below -this, log(1 + r) is log(p + q e^(2z)) from its two positive
 # parts: 1 + r formed as a sum cancels when r -> -1 (u near the end of (0, 1)
 # away from the peak, with |alpha l| large); log1p is used in between.
-_LOG1P_REL_DIRECT_MIN = 0.5
+_QUANTILE_FAR_R = 0.5
 
-# Bisection bracket of ghg_g_for_mean_cosine is |g| <= 1 - this many ulps of 1,
-# so that 1 - g^2 stays a normal, non-zero number in the working dtype.
-_G_MAX_ULPS = 4
+# Bisection bracket of ghg_g_for_mean_cosine is |g| <= 1 - this * eps, so that
+# 1 - g and log(1 - g) stay finite and non-zero in the working dtype.
+_G_MAX_EPS = 4
 
 
 # ---------------------------------------------------------------------------
@@ -253,13 +262,13 @@ def _log1p_rel_series(r: Array) -> Array:
 def _trunc_exp_quantile(x: Array, u: Array) -> tuple[Array, Array]:
     """Quantile of tau in [-1, 1] with density ~ exp(-x tau), u = P(T >= tau).
 
-    tau = 1 - log(1 + u expm1(2x)) / x.  Through tau(x, u) = -tau(-x, 1 - u)
-    it is evaluated with z = -|x| <= 0 only (expm1(2z) in (-1, 0], no
-    overflow), as tau = sigma (1 - h), sigma = sign of the end nearer u's
-    end, h = log(1 + r)/z in [0, 2], r = q expm1(2z) and q the matching
-    one of u, 1 - u.  For |r| < 0.1 (which includes x -> 0) h is written
-    h = 2 q E(2z) Lambda(r), with no division by z.  Returns
-    (1 + tau, 1 - tau), each formed without cancellation at its own end.
+    tau = 1 - h with h = log(1 + u expm1(2x)) / x for x <= 0; for x > 0 the
+    mirror identity tau(x, u) = -tau(-x, 1 - u) gives tau = h - 1 with h of
+    (-x, 1 - u).  So only z = -|x| <= 0 is used (expm1(2z) in (-1, 0], no
+    overflow): h = log(1 + r)/z in [0, 2] with r = q expm1(2z) and q = u or
+    1 - u, p = 1 - q.  For |r| < 0.1 (which covers x -> 0) h is written
+    2 q E(2z) Lambda(r), with no division by z.  Returns (1 + tau, 1 - tau);
+    h is the one that is small at its own end, so neither cancels.
     """
     nonpos = x <= 0
     z = jnp.where(nonpos, x, -x)  # -|x|, with derivative +-1 also at x = 0
@@ -269,11 +278,11 @@ def _trunc_exp_quantile(x: Array, u: Array) -> tuple[Array, Array]:
     two_z = 2 * z
     r = q * jnp.expm1(two_z)  # in (-1, 0]
 
-    small = jnp.abs(r) < _LOG1P_REL_SERIES_MAX
+    small = jnp.abs(r) < _QUANTILE_SERIES_MAX_R
     h_small = 2 * q * _exprel(two_z) * _log1p_rel_series(jnp.where(small, r, jnp.zeros_like(r)))
     # |r| >= 0.1 implies |2z| > 0.1: dividing by z is safe there.
     z_big = jnp.where(small, -one, z)
-    far = r < -_LOG1P_REL_DIRECT_MIN
+    far = r < -_QUANTILE_FAR_R
     log1p_near = _log1p(jnp.where(far | small, -_const(0.5, r), r))
     # 1 + r = p + q e^(2z) from positive parts; there q > 1/2, and p = 0
     # (u at an end) gives log p = -inf, i.e. exactly h = 2.
@@ -355,7 +364,7 @@ def ghg_g_for_mean_cosine(mean_cosine: ArrayLike, gamma: ArrayLike) -> Array:
     """Asymmetry g of the generalized HG function with the given mean cosine.
 
     Solves ``ghg_mean_cosine(g, gamma) == mean_cosine`` elementwise
-    (arguments broadcast) by bisection on ``|g| <= 1 - 4 ulp`` (the mean
+    (arguments broadcast) by bisection on ``|g| <= 1 - 4 eps`` (the mean
     cosine increases with g), with as many steps as the dtype has mantissa
     bits, followed by one Newton step from the (gradient-stopped) bisection
     point.  The Newton step polishes the root and carries the
@@ -372,7 +381,7 @@ def ghg_g_for_mean_cosine(mean_cosine: ArrayLike, gamma: ArrayLike) -> Array:
     m_s, gamma_s = jax.lax.stop_gradient(m), jax.lax.stop_gradient(gamma)
 
     finfo = jnp.finfo(dtype)
-    g_max = jnp.full(m.shape, 1 - _G_MAX_ULPS * finfo.eps, dtype)
+    g_max = jnp.full(m.shape, 1 - _G_MAX_EPS * finfo.eps, dtype)
     lo, hi = -g_max, g_max
 
     def bisect(_, bracket):
