@@ -70,7 +70,7 @@ def throughput(photon_counts, step_caps):
             for photons in photon_counts:
                 config = Walk(n_photons=photons, n_steps=steps, precision=precision)
                 tally, compile_s, run_s = timed(eqx.filter_jit(walk), config, *plate_args(precision))
-                est = _estimate.integrals(tally, PLATE["kappa"], photons)
+                est = _estimate.integrals(tally, PLATE["kappa"])
                 steps_total = float(tally.steps)
                 rows.append(dict(
                     precision=precision, photons=photons, step_cap=steps, compile_s=compile_s, run_s=run_s,
@@ -108,13 +108,12 @@ def residual_vs_steps(step_caps, taus, photons):
     rows = []
     for steps in step_caps:
         config = Walk(n_photons=photons, n_steps=steps)
-        batch = eqx.filter_jit(eqx.filter_vmap(walk, in_axes=(None, 0, 0, 0, 0, None, 0)))
         k = len(taus)
-        tally = batch(config, jnp.asarray(taus), jnp.full(k, PLATE["n"]), jnp.ones(k),
+        tally = _estimate._jit_walk_batch(config, jnp.asarray(taus), jnp.full(k, PLATE["n"]), jnp.ones(k),
                       vsjax.HenyeyGreenstein(jnp.full(k, PLATE["g"])), jax.random.key(0), jnp.full(k, PLATE["kappa"]))
         for i, tau in enumerate(taus):
             t = jax.tree_util.tree_map(lambda x: x[i], tally)
-            est = _estimate.integrals(t, PLATE["kappa"], photons)
+            est = _estimate.integrals(t, PLATE["kappa"])
             rows.append(dict(tau=tau, step_cap=steps, residual=float(est["residual"]),
                              steps_per_photon=float(t.steps) / photons))
     print("step cap " + " ".join(f"tau={t:>5g}" for t in taus))
@@ -133,13 +132,13 @@ def paper_configurations(precision, target=0.003, gamma=1.5):
     """All 12 (plate, angle) R and T at `target` relative standard error."""
     cases = [dict(thickness=h, n=PLATE["n"], mu=PAPER_MU_MM, kappa=PLATE["kappa"], g=PLATE["g"], gamma=gamma,
                   incidence=a) for h in PAPER_PLATES_MM for a in PAPER_ANGLES]
+    # a pilot run sets each configuration's photon count (10 % margin)
     pilot = vsjax.forward_batch(cases, photons=20_000, steps=4000, precision=precision)
-    need = 0.0
+    photons = []
     for e in pilot:
-        for key in ("R", "T"):
-            sd = float(getattr(e, f"{key}_stderr")) * math.sqrt(20_000)
-            need = max(need, (sd / (target * float(getattr(e, key)))) ** 2)
-    photons = int(math.ceil(need / 1000) * 1000)
+        need = max((float(getattr(e, f"{k}_stderr")) * math.sqrt(20_000) / (target * float(getattr(e, k)))) ** 2
+                   for k in ("R", "T"))
+        photons.append(int(math.ceil(1.1 * need / 1000) * 1000))
     fn = lambda: vsjax.forward_batch(cases, photons=photons, steps=4000, precision=precision)
     t0 = time.perf_counter()
     jax.block_until_ready([e.R for e in fn()])
@@ -149,9 +148,9 @@ def paper_configurations(precision, target=0.003, gamma=1.5):
     jax.block_until_ready([e.R for e in est])
     run = time.perf_counter() - t0
     worst = max(max(float(e.R_stderr / e.R), float(e.T_stderr / e.T)) for e in est)
-    print(f"{precision:8} gamma {gamma}: {photons} photons per configuration, run {run:.2f} s, "
+    print(f"{precision:8} gamma {gamma}: {sum(photons)} photons in all ({min(photons)}-{max(photons)}), run {run:.2f} s, "
           f"compile {max(first - run, 0):.2f} s, worst relative stderr {worst:.4f}")
-    return dict(precision=precision, gamma=gamma, photons_per_configuration=photons, run_s=run,
+    return dict(precision=precision, gamma=gamma, photons_per_configuration=photons, photons_total=sum(photons), run_s=run,
                 compile_s=max(first - run, 0), worst_relative_stderr=worst,
                 steps_per_photon=float(np.mean([float(e.steps_per_photon) for e in est])))
 

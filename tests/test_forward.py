@@ -76,7 +76,7 @@ def test_against_adding_doubling(ad_grid_tallies):
     for i, (tau, g, inc) in enumerate(combos):
         t = jax.tree_util.tree_map(lambda x: x[i], tally)
         for albedo in ALBEDOS:
-            mc = _estimate.integrals(t, 1 - albedo, PHOTONS)
+            mc = _estimate.integrals(t, 1 - albedo)
             _closed(type("E", (), mc))
             ref = iad_rt_converged(albedo, tau, g, 1.495, inc)
             for key in ("R", "T"):
@@ -159,7 +159,7 @@ def test_hash_and_threefry_generators_agree():
     for gen in ("hash", "threefry"):
         config = Walk(n_photons=PHOTONS, n_steps=STEPS, generator=gen)
         tally = eqx.filter_jit(walk)(config, *args, jax.random.key(5), jnp.asarray(0.0))
-        out[gen] = _estimate.integrals(tally, 0.001, PHOTONS)
+        out[gen] = _estimate.integrals(tally, 0.001)
     for key in ("R", "T"):
         dev = abs(float(out["hash"][key] - out["threefry"][key]))
         se = math.hypot(float(out["hash"][f"{key}_stderr"]), float(out["threefry"][f"{key}_stderr"]))

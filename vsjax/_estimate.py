@@ -22,7 +22,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax import Array
+from jax import Array, lax
 
 from ._interface import Smooth
 from ._phase import AbstractPhase, GeneralizedHG, HenyeyGreenstein, Isotropic
@@ -46,11 +46,11 @@ def _survival_jvp(primals, tangents):
     return jnp.power(q, m), slope * dq
 
 
-def _mean_and_stderr(counts: Array, x: Array, n_photons: int):
+def _mean_and_stderr(counts: Array, x: Array, n_photons: Array):
     """Mean of per-photon values x[m] (one per count bin) and its standard error."""
     s1 = jnp.sum(counts * x) / n_photons
     s2 = jnp.sum(counts * x * x) / n_photons
-    var = jnp.maximum(s2 - s1 * s1, 0) / max(n_photons - 1, 1)
+    var = jnp.maximum(s2 - s1 * s1, 0) / jnp.maximum(n_photons - 1, 1)
     return s1, jnp.sqrt(var)
 
 
@@ -83,9 +83,10 @@ class Estimate(eqx.Module):
     btdf_stderr: Array | None = None
 
 
-def integrals(tally: WalkTally, kappa: Array, n_photons: int) -> dict:
+def integrals(tally: WalkTally, kappa: Array) -> dict:
     """R, T, A, residual (and standard errors) for any kappa from one walk's counts."""
     counts = tally.counts.astype(tally.weight.dtype)
+    n_photons = tally.photons.astype(counts.dtype)
     kappa = jnp.asarray(kappa, tally.weight.dtype)
     m = jnp.arange(counts.shape[1], dtype=counts.dtype)
     w = tally.weight
@@ -104,9 +105,9 @@ def integrals(tally: WalkTally, kappa: Array, n_photons: int) -> dict:
 
 
 def estimate(tally: WalkTally, kappa: Array, config: Walk) -> Estimate:
-    N = config.n_photons
-    out = integrals(tally, kappa, N)
-    dR, dT = jax.jacfwd(lambda k: (lambda o: (o["R"], o["T"]))(integrals(tally, k, N)))(
+    N = tally.photons.astype(tally.weight.dtype)
+    out = integrals(tally, kappa)
+    dR, dT = jax.jacfwd(lambda k: (lambda o: (o["R"], o["T"]))(integrals(tally, k)))(
         jnp.asarray(kappa, tally.weight.dtype)
     )
     angular = {}
@@ -115,7 +116,7 @@ def estimate(tally: WalkTally, kappa: Array, config: Walk) -> Estimate:
         s1, s2 = tally.angular / N, tally.angular_sq / N
         if not config.track_azimuth:  # azimuth-averaged: every exit sits in phi bin 0
             s1, s2, omega = s1[..., :1], s2[..., :1], jnp.sum(omega, axis=2, keepdims=True)
-        err = jnp.sqrt(jnp.maximum(s2 - s1 * s1, 0) / max(N - 1, 1))
+        err = jnp.sqrt(jnp.maximum(s2 - s1 * s1, 0) / jnp.maximum(N - 1, 1))
         shape = tally.angular.shape
         f = jnp.broadcast_to(tally.weight * s1 / omega, shape)
         e = jnp.broadcast_to(tally.weight * err / omega, shape)
@@ -128,7 +129,17 @@ def estimate(tally: WalkTally, kappa: Array, config: Walk) -> Estimate:
 _jit_walk = eqx.filter_jit(walk)
 
 
-_jit_walk_batch = eqx.filter_jit(eqx.filter_vmap(walk, in_axes=(None, 0, 0, 0, 0, None, 0)))
+@eqx.filter_jit
+def _jit_walk_batch(config, tau, n, nu_in, phase, key, kappa, photons=None):
+    """Cases one after another in one compiled call.
+
+    NOTE: lax.map, not vmap: a vmapped while-loop runs every case until the
+    slowest has finished, which cost 30 percent on the paper's 12 configurations.
+    """
+    if photons is None:
+        photons = jnp.full(tau.shape, config.n_photons, jnp.int32)
+    one = lambda a: walk(config, a[0], a[1], a[2], a[3], key, a[4], a[5])
+    return lax.map(one, (tau, n, nu_in, phase, kappa, photons))
 
 
 def _phase_for(g, gamma) -> AbstractPhase:
@@ -202,7 +213,7 @@ CASE_FIELDS = ("thickness", "n", "mu", "kappa", "g", "gamma", "incidence")
 def forward_batch(
     cases: list[dict],
     *,
-    photons: int = 100_000,
+    photons: int | list[int] = 100_000,
     steps: int = 2000,
     seed: int = 0,
     precision: str = "float64",
@@ -215,12 +226,16 @@ def forward_batch(
 
     **Arguments:** `cases`, a list of dicts with the keys of `forward`'s physical
     arguments (`gamma` defaults to 1.5, `incidence` to 0); the rest as in `forward`,
-    shared by all cases.  Cases of one phase-function type share one compilation.
+    shared by all cases; `photons` may also be one count per case.  Cases of one
+    phase-function type share one compilation.
 
     **Returns:** one `Estimate` per case, in order.
     """
     if not cases:
         return []
+    counts = [photons] * len(cases) if isinstance(photons, (int, np.integer)) else list(photons)
+    if len(counts) != len(cases):
+        raise ValueError(f"photons: {len(counts)} counts for {len(cases)} cases")
     full = []
     for i, case in enumerate(cases):
         unknown = set(case) - set(CASE_FIELDS)
@@ -231,18 +246,21 @@ def forward_batch(
         if missing:
             raise ValueError(f"case {i}: missing {missing}")
         try:
-            check_forward_args(*(c[k] for k in CASE_FIELDS), photons, steps)
+            check_forward_args(*(c[k] for k in CASE_FIELDS), counts[i], steps)
         except ValueError as err:
             raise ValueError(f"case {i}: {err}") from None
         full.append(c)
     col = {k: np.asarray([c[k] for c in full], dtype=float) for k in CASE_FIELDS}
-    config = _walk_config(photons, steps, lanes, grid, col["incidence"], precision, front, back)
+    config = _walk_config(max(counts), steps, lanes, grid, col["incidence"], precision, front, back)
     dtype = config.dtype
     tau = jnp.asarray(col["thickness"] / col["mu"], dtype)
     nu_in = jnp.asarray(np.cos(np.radians(col["incidence"])), dtype)
     phase = _phase_for(jnp.asarray(col["g"], dtype), jnp.asarray(col["gamma"], dtype))
     kappa = jnp.asarray(col["kappa"], dtype)
-    tally = _jit_walk_batch(config, tau, jnp.asarray(col["n"], dtype), nu_in, phase, jax.random.key(seed), kappa)
+    tally = _jit_walk_batch(
+        config, tau, jnp.asarray(col["n"], dtype), nu_in, phase, jax.random.key(seed), kappa,
+        jnp.asarray(counts, jnp.int32),
+    )
     return [
         estimate(jax.tree_util.tree_map(lambda x: x[i], tally), kappa[i], config) for i in range(len(full))
     ]

@@ -151,6 +151,7 @@ class WalkTally(eqx.Module):
     counts: Array  # int32 (3, n_steps + 2): photons by ending and interaction count
     angular: Array | None  # (2, n_theta, n_phi): sum over exits of (1-kappa)^m
     angular_sq: Array | None  # the same for (1-kappa)^(2m)
+    photons: Array  # int32: the number of photons followed
     weight: Array  # W, the weight of every MC photon (forced collision)
     R_specular: Array
     T_direct: Array
@@ -255,8 +256,16 @@ class _Lanes(eqx.Module):
     code: Array
 
 
-def walk(config: Walk, tau: Array, n: Array, nu_in: Array, phase: AbstractPhase, key: Array, kappa: Array) -> WalkTally:
-    """Follow the photons; see the module docstring. Jit with eqx.filter_jit."""
+def walk(
+    config: Walk, tau: Array, n: Array, nu_in: Array, phase: AbstractPhase, key: Array, kappa: Array,
+    photons: Array | None = None,
+) -> WalkTally:
+    """Follow the photons; see the module docstring. Jit with eqx.filter_jit.
+
+    ``photons`` (a traced integer, at most ``config.n_photons``) follows fewer
+    photons without recompiling, so each case of a batch can have its own count;
+    photon ``i`` has the same walk whatever the count.
+    """
     dtype = config.dtype
     tau, n, nu_in, kappa = (jnp.asarray(x, dtype) for x in (tau, n, nu_in, kappa))
     phase = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), phase)
@@ -269,7 +278,7 @@ def walk(config: Walk, tau: Array, n: Array, nu_in: Array, phase: AbstractPhase,
         return _rng.uniforms(seed, counter, count, dtype)
 
     K = config.n_steps
-    N = config.n_photons
+    N = jnp.asarray(config.n_photons if photons is None else photons, jnp.int32)
     beam = ballistic(tau, n, nu_in)
     sin_t = jnp.sqrt(jnp.maximum(1 - beam.nu_t * beam.nu_t, 0))
     q = 1 - kappa
@@ -393,7 +402,7 @@ def walk(config: Walk, tau: Array, n: Array, nu_in: Array, phase: AbstractPhase,
         lanes, tallies = record(lanes, tallies)
         return lanes, next_photon, tallies
 
-    width = min(config.lanes, N)
+    width = min(config.lanes, config.n_photons)
     widths = [width]
     while widths[-1] // _NARROWING >= _MIN_LANES:
         widths.append(widths[-1] // _NARROWING)
@@ -424,6 +433,6 @@ def walk(config: Walk, tau: Array, n: Array, nu_in: Array, phase: AbstractPhase,
             lanes = eqx.tree_at(lambda s: s.active, lanes, lanes.active & (jnp.arange(narrower, dtype=jnp.int32) < count))
     counts, ang, ang_sq, steps = tallies
     return WalkTally(
-        counts, ang if grid is not None else None, ang_sq if grid is not None else None,
+        counts, ang if grid is not None else None, ang_sq if grid is not None else None, N,
         beam.weight, beam.R_specular, beam.T_direct, steps,
     )
