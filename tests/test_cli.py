@@ -50,7 +50,9 @@ def test_same_seed_same_json(capsys):
         ("--photons", "0", "photons"),
         ("--steps", "0", "steps"),
         ("--precision", "float16", "precision"),
-        ("--front", "beckmann:0.1", "front"),
+        ("--front", "beckmann:-0.1", "front"),
+        ("--front", "ggx:abc", "front"),
+        ("--front", "table:relief.csv", "front"),
         ("--back", "velvet", "back"),
     ],
 )
@@ -109,3 +111,11 @@ def test_installed_command_prints_only_json_on_stdout():
     assert set(KEYS) <= set(json.loads(run.stdout))
     bad = subprocess.run([exe, "forward", *PLATE, "--kappa", "2"], capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and "kappa" in bad.stderr and bad.stdout == ""
+
+
+def test_rough_faces_from_the_command_line(capsys):
+    """`beckmann:ALPHA` and `ggx:ALPHA` faces run, close energy and report no
+    mirror reflection (a rough front has none)."""
+    result = _json(capsys, ["forward", *PLATE, *SMALL, "--front", "ggx:0.2", "--back", "beckmann:0.1", "--json"])
+    assert result["R_specular"] == 0 and result["settings"]["front"] == "ggx:0.2"
+    assert abs(sum(result[k] for k in ("R", "T", "A", "residual")) - 1) < 1e-6

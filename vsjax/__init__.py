@@ -6,13 +6,14 @@ import jax as _jax
 _jax.config.update("jax_enable_x64", True)
 
 from ._estimate import Estimate as Estimate, forward as forward, forward_batch as forward_batch, integrals as integrals
-from ._interface import AbstractFace as AbstractFace, Smooth as Smooth, cos_snell as cos_snell, fresnel_r as fresnel_r
+from ._interface import AbstractFace as AbstractFace, Rough as Rough, Smooth as Smooth, cos_snell as cos_snell, fresnel_r as fresnel_r
 from ._phase import (
     AbstractPhase as AbstractPhase,
     GeneralizedHG as GeneralizedHG,
     HenyeyGreenstein as HenyeyGreenstein,
     Isotropic as Isotropic,
 )
+from ._relief import AbstractRelief as AbstractRelief, Beckmann as Beckmann, GGX as GGX
 from ._slab import Medium as Medium, Slab as Slab
 from ._version import __version__ as __version__
 from ._walk import AngularGrid as AngularGrid, Walk as Walk, WalkTally as WalkTally, ballistic as ballistic, walk as walk

@@ -27,7 +27,7 @@ from jax import Array, lax
 from ._interface import Smooth
 from ._phase import AbstractPhase, GeneralizedHG, HenyeyGreenstein, Isotropic
 from ._slab import check_count, check_range
-from ._walk import BACK, FRONT, INSIDE, AngularGrid, Walk, WalkTally, walk
+from ._walk import BACK, FRONT, INSIDE, LOST, AngularGrid, Walk, WalkTally, walk
 
 SCALARS = ("R", "T", "R_specular", "T_direct", "A", "residual")
 
@@ -74,6 +74,8 @@ class Estimate(eqx.Module):
     T_direct_stderr: Array
     A_stderr: Array
     residual_stderr: Array
+    lost: Array  # dropped by a single-scattering rough face (0 otherwise)
+    lost_stderr: Array
     dR_dkappa: Array
     dT_dkappa: Array
     steps_per_photon: Array
@@ -92,7 +94,7 @@ def integrals(tally: WalkTally, kappa: Array) -> dict:
     w = tally.weight
     left = survival(1 - kappa, m)
     out = {}
-    for name, row in (("R", FRONT), ("T", BACK), ("residual", INSIDE)):
+    for name, row in (("R", FRONT), ("T", BACK), ("residual", INSIDE), ("lost", LOST)):
         mean, err = _mean_and_stderr(counts[row], left, n_photons)
         out[name], out[f"{name}_stderr"] = w * mean, w * err
     mean, err = _mean_and_stderr(jnp.sum(counts, axis=0), 1 - left, n_photons)

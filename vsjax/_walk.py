@@ -56,11 +56,12 @@ import jax.numpy as jnp
 from jax import Array, lax
 
 from . import _rng
-from ._interface import Smooth, cos_snell, fresnel_r
+from ._interface import AbstractFace, Rough, Smooth, cos_snell, facet_scatter, fresnel_r
 from ._phase import AbstractPhase
 
-# endings of a photon, the first index of `WalkTally.counts`
-FRONT, BACK, INSIDE = 0, 1, 2
+# endings of a photon, the first index of `WalkTally.counts`; LOST: dropped by
+# a single-scattering rough face (`Rough(single_scattering=True)`)
+FRONT, BACK, INSIDE, LOST = 0, 1, 2, 3
 
 
 # |nu| above this counts as along the normal when rotating a direction: the
@@ -107,8 +108,8 @@ class Walk(eqx.Module):
     track_azimuth: bool = False
     precision: str = "float64"
     generator: str = "hash"
-    front: Smooth = Smooth()
-    back: Smooth = Smooth()
+    front: AbstractFace = Smooth()
+    back: AbstractFace = Smooth()
 
     def __check_init__(self):
         for name in ("n_photons", "n_steps", "lanes", "block"):
@@ -120,8 +121,8 @@ class Walk(eqx.Module):
         if self.generator not in ("hash", "threefry"):
             raise ValueError(f"generator = {self.generator!r} must be 'hash' or 'threefry'")
         for name, face in (("front", self.front), ("back", self.back)):
-            if not isinstance(face, Smooth):
-                raise ValueError(f"{name}: only Smooth faces are implemented, got {face!r}")
+            if not isinstance(face, (Smooth, Rough)):
+                raise ValueError(f"{name} must be Smooth() or Rough(relief), got {face!r}")
 
     @property
     def dtype(self):
@@ -148,7 +149,7 @@ Walk.__init__.__doc__ = """**Arguments:**
 class WalkTally(eqx.Module):
     """What a walk returns (counts are exact integers; sums are per unit weight)."""
 
-    counts: Array  # int32 (3, n_steps + 2): photons by ending and interaction count
+    counts: Array  # int32 (4, n_steps + 2): photons by ending and interaction count
     angular: Array | None  # (2, n_theta, n_phi): sum over exits of (1-kappa)^m
     angular_sq: Array | None  # the same for (1-kappa)^(2m)
     photons: Array  # int32: the number of photons followed
@@ -250,6 +251,10 @@ class _Lanes(eqx.Module):
     uz: Array
     m: Array  # int32 interactions so far
     active: Array  # bool
+    # rough faces: the photon is at a face, about to meet its relief (from air
+    # if `outside`); its direction points towards the face
+    pending: Array
+    outside: Array
     # ending recorded during the current block (a photon that left keeps its
     # last direction inside, up to the sign of uz, until the block is recorded)
     done: Array
@@ -279,8 +284,16 @@ def walk(
 
     K = config.n_steps
     N = jnp.asarray(config.n_photons if photons is None else photons, jnp.int32)
+    smooth = isinstance(config.front, Smooth) and isinstance(config.back, Smooth)
     beam = ballistic(tau, n, nu_in)
     sin_t = jnp.sqrt(jnp.maximum(1 - beam.nu_t * beam.nu_t, 0))
+    if smooth:  # the whole unscattered beam in closed form, forced first collision
+        weight, R_specular, T_direct = beam.weight, beam.R_specular, beam.T_direct
+    elif isinstance(config.front, Smooth):  # only the first-surface mirror reflection
+        r_out = fresnel_r(nu_in, one, n)
+        weight, R_specular, T_direct = 1 - r_out, r_out, jnp.zeros_like(r_out)
+    else:  # a rough front: everything by MC, from the first facet on
+        weight, R_specular, T_direct = one, jnp.zeros_like(one), jnp.zeros_like(one)
     q = 1 - kappa
 
     grid = config.grid
@@ -290,7 +303,10 @@ def walk(
         n_theta, n_phi = len(grid.theta_edges) - 1, len(grid.phi_edges) - 1
 
     def start(lanes: _Lanes, take: Array, photon: Array) -> _Lanes:
-        """Begin photons in lanes ``take``: forced first collision, then scatter."""
+        """Begin photons in lanes ``take``: forced first collision, then scatter
+        (smooth faces); or at the front face (rough faces, see `start_rough`)."""
+        if not smooth:
+            return start_rough(lanes, take, photon)
         seed = _rng.photon_seed(word, photon)
         zero = jnp.zeros_like(photon)
         u, u_cos, u_azimuth = draw(seed, photon, zero, 3)
@@ -315,8 +331,114 @@ def walk(
             ),
         )
 
+    def start_rough(lanes: _Lanes, take: Array, photon: Array) -> _Lanes:
+        """A rough front: the photon waits at the front face, in air, for its
+        first facet.  A smooth front over a rough back: it enters refracted (the
+        mirror reflection is done analytically) and flies freely."""
+        seed = _rng.photon_seed(word, photon)
+        zero = jnp.zeros_like(photon)
+        rough_front = isinstance(config.front, Rough)
+        sin_i = jnp.sqrt(jnp.maximum(1 - nu_in * nu_in, 0))
+        ux0 = jnp.broadcast_to(sin_i if rough_front else sin_t, photon.shape).astype(dtype)
+        uz0 = jnp.broadcast_to(nu_in if rough_front else beam.nu_t, photon.shape).astype(dtype)
+        pick = lambda new, old: jnp.where(take, new, old)
+        flag = jnp.full(photon.shape, rough_front)
+        return eqx.tree_at(
+            lambda s: (s.photon, s.seed, s.step, s.z, s.ux, s.uy, s.uz, s.m, s.active, s.pending, s.outside),
+            lanes,
+            (
+                pick(photon, lanes.photon), pick(seed, lanes.seed), pick(zero, lanes.step),
+                pick(jnp.zeros_like(ux0), lanes.z), pick(ux0, lanes.ux), pick(jnp.zeros_like(ux0), lanes.uy),
+                pick(uz0, lanes.uz), pick(zero, lanes.m), lanes.active | take,
+                pick(flag, lanes.pending), pick(flag, lanes.outside),
+            ),
+        )
+
+    def bounce(face, vx, vy, vz, n_i, n_t, u1, u2, u3, u4):
+        """One meeting with a face (local frame, v = -direction, vz > 0).
+        Returns the outgoing direction in that frame, whether it crossed the
+        face, and whether it leaves the relief (else it meets it again)."""
+        if isinstance(face, Smooth):
+            zero = jnp.zeros_like(vz)
+            ox, oy, oz, reflected = facet_scatter(vx, vy, vz, zero, zero, zero + 1, n_i, n_t, u3)
+            return ox, oy, oz, ~reflected, jnp.ones_like(reflected)
+        mx, my, mz = face.relief.sample_visible(vx, vy, vz, u1, u2)
+        ox, oy, oz, reflected = facet_scatter(vx, vy, vz, mx, my, mz, n_i, n_t, u3)
+        away = jnp.where(reflected, oz, -oz)  # > 0: heading away from the relief
+        nu_o = jnp.clip(jnp.abs(oz), 1e-12, 1)
+        leaves = (away > 0) & (u4 < face.relief.G1(nu_o))
+        return ox, oy, oz, ~reflected, leaves
+
+    def step_general(lanes: _Lanes) -> _Lanes:
+        """One interaction, or one meeting with a face, for every active lane
+        (any faces; no path folding, since a rough face has no critical angle)."""
+        k = lanes.step
+        u_path, u1, u2, u3, u4 = draw(lanes.seed, lanes.photon, k + 1, 5)
+        s = -jnp.log(u_path)
+        uz = lanes.uz
+        nu = jnp.abs(uz)
+        going_down = uz > 0
+        to_face = jnp.where(going_down, tau - lanes.z, lanes.z)
+        at_face = lanes.pending | (s * nu >= to_face)
+        at_back = jnp.where(lanes.pending, lanes.z > 0.5 * tau, going_down)
+        # interaction inside
+        sx, sy, sz = _scatter(phase, lanes.ux, lanes.uy, uz, u1, u2, config.track_azimuth)
+        z_int = jnp.clip(lanes.z + s * uz, 0, tau)
+        # the face: local frame with z towards the side the light comes from
+        from_air = lanes.pending & lanes.outside
+        n_i = jnp.where(from_air, one, n)
+        n_t = jnp.where(from_air, n, one)
+        if config.track_azimuth:
+            vx, vy = -lanes.ux, -lanes.uy
+        else:  # an isotropic face only sees the polar angle
+            vx, vy = -jnp.sqrt(jnp.maximum(1 - nu * nu, 0)), jnp.zeros_like(nu)
+        args = (vx, vy, nu, n_i, n_t, u1, u2, u3, u4)
+        front, back = config.front, config.back
+        if type(front) is type(back) and (isinstance(front, Smooth) or type(front.relief) is type(back.relief)):
+            if isinstance(front, Rough):  # one relief type: one bounce, per-lane roughness
+                alpha = jnp.where(at_back, back.relief.alpha, front.relief.alpha).astype(dtype)
+                front = eqx.tree_at(lambda f: f.relief.alpha, front, alpha)
+            out = bounce(front, *args)
+        else:
+            f, b = bounce(front, *args), bounce(back, *args)
+            out = tuple(jnp.where(at_back, bb, ff) for ff, bb in zip(f, b))
+        ox, oy, oz, crossed, leaves = out
+        outside_new = jnp.where(crossed, ~from_air, from_air)
+        # back to the slab's frame: the local z points into the side the light
+        # came from (+z inside at the front face and in air below the back face)
+        side_sign = jnp.where(at_back == from_air, 1, -1).astype(dtype)
+        uz_face = side_sign * oz
+        ux_face, uy_face = (ox, oy) if config.track_azimuth else (lanes.ux, lanes.uy)
+        exits = at_face & outside_new & leaves
+        single = [isinstance(f_, Rough) and f_.single_scattering for f_ in (config.front, config.back)]
+        lost = at_face & ~leaves & (jnp.where(at_back, single[1], single[0]) if any(single) else False)
+        z_face = jnp.where(at_back, tau, jnp.zeros_like(tau))
+        keep = lambda new, old: jnp.where(lanes.active, new, old)
+        z_new = jnp.where(at_face, z_face, z_int)
+        ux_new = jnp.where(at_face, ux_face, sx)
+        uy_new = jnp.where(at_face, uy_face, sy)
+        uz_new = jnp.where(at_face, uz_face, sz)
+        m_new = lanes.m + jnp.where(at_face, 0, 1)
+        k_new = k + 1
+        leave = lanes.active & (exits | lost)
+        capped = lanes.active & ~leave & (k_new >= K)
+        ended = leave | capped
+        code = jnp.where(exits, jnp.where(at_back, BACK, FRONT), jnp.where(lost, LOST, INSIDE))
+        return eqx.tree_at(
+            lambda s: (s.step, s.z, s.ux, s.uy, s.uz, s.m, s.active, s.pending, s.outside, s.done, s.code),
+            lanes,
+            (
+                keep(k_new, k), keep(z_new, lanes.z), keep(ux_new, lanes.ux), keep(uy_new, lanes.uy),
+                keep(uz_new, uz), keep(m_new, lanes.m), lanes.active & ~ended,
+                keep(at_face & ~leaves, lanes.pending), keep(outside_new, lanes.outside),
+                lanes.done | ended, jnp.where(ended, code, lanes.code),
+            ),
+        )
+
     def step(lanes: _Lanes) -> _Lanes:
         """One interaction or one face hit for every active lane."""
+        if not smooth:
+            return step_general(lanes)
         k = lanes.step
         # counter 0 belongs to the forced first collision
         u_path, u_cos, u_azimuth, u_face = draw(lanes.seed, lanes.photon, k + 1, 4)
@@ -375,7 +497,9 @@ def walk(
         if grid is not None:
             left = lanes.done & (lanes.code != INSIDE)
             # exit direction in air: Snell for the polar angle, azimuth unchanged
-            exit_cos = cos_snell(jnp.abs(lanes.uz), n, one)
+            # (smooth walk: the last direction inside is kept); the general walk
+            # keeps the direction in air
+            exit_cos = cos_snell(jnp.abs(lanes.uz), n, one) if smooth else jnp.abs(lanes.uz)
             theta = jnp.degrees(jnp.arccos(jnp.clip(exit_cos, 0, 1)))
             it = jnp.clip(jnp.searchsorted(theta_edges, theta, side="right") - 1, 0, n_theta - 1)
             phi = jnp.arctan2(jnp.abs(lanes.uy), lanes.ux) if config.track_azimuth else jnp.zeros_like(theta)
@@ -411,14 +535,15 @@ def walk(
     def new_lanes(size):
         zi = jnp.zeros(size, jnp.int32)
         zf = jnp.zeros(size, dtype)
-        return _Lanes(zi, zi.astype(jnp.uint32), zi, zf, zf, zf, zf + 1, zi, zi.astype(bool), zi.astype(bool), zi)
+        no = zi.astype(bool)
+        return _Lanes(zi, zi.astype(jnp.uint32), zi, zf, zf, zf, zf + 1, zi, no, no, no, no, zi)
 
     if grid is not None:
         ang = jnp.zeros((2, n_theta, n_phi), dtype)
         ang_sq = jnp.zeros((2, n_theta, n_phi), dtype)
     else:
         ang = ang_sq = jnp.zeros((), dtype)
-    tallies = (jnp.zeros((3, K + 2), jnp.int32), ang, ang_sq, jnp.zeros((), dtype))
+    tallies = (jnp.zeros((4, K + 2), jnp.int32), ang, ang_sq, jnp.zeros((), dtype))
     lanes = new_lanes(widths[0])
     next_photon = jnp.zeros((), jnp.int32)
     for i, size in enumerate(widths[:-1]):
@@ -434,5 +559,5 @@ def walk(
     counts, ang, ang_sq, steps = tallies
     return WalkTally(
         counts, ang if grid is not None else None, ang_sq if grid is not None else None, N,
-        beam.weight, beam.R_specular, beam.T_direct, steps,
+        weight, R_specular, T_direct, steps,
     )

@@ -25,8 +25,8 @@ _FORWARD_FIELDS = {
     "g": (float, None, "phase-function asymmetry parameter, (-1, 1)"),
     "gamma": (float, 1.5, "phase-function exponent Gamma (> 0; 1.5 = Henyey-Greenstein)"),
     "incidence": (float, 0.0, "incidence angle in air, degrees, [0, 90)"),
-    "front": (str, "smooth", "front face: smooth (rough reliefs: later)"),
-    "back": (str, "smooth", "back face: smooth"),
+    "front": (str, "smooth", "front face: smooth, beckmann:ALPHA or ggx:ALPHA"),
+    "back": (str, "smooth", "back face: smooth, beckmann:ALPHA or ggx:ALPHA"),
     "photons": (int, None, "photons to follow (default: from the preset)"),
     "steps": (int, None, "most steps per photon (default: from the preset)"),
     "seed": (int, 0, "random seed (common random numbers)"),
@@ -44,14 +44,24 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _surface(spec: str, field: str):
-    from ._interface import Smooth
+    """`smooth`, `beckmann:ALPHA` or `ggx:ALPHA` -> a face."""
+    from ._interface import Rough, Smooth
+    from ._relief import GGX, Beckmann
 
-    if spec.strip().lower() == "smooth":
+    kind, _, arg = spec.strip().lower().partition(":")
+    if kind == "smooth" and not arg:
         return Smooth()
-    kind = spec.split(":", 1)[0].strip().lower()
-    if kind in ("beckmann", "ggx", "table"):
-        raise UsageError(f"{field} = {spec!r}: rough faces ({kind}) are not implemented yet; allowed: smooth")
-    raise UsageError(f"{field} = {spec!r} is not a surface; allowed: smooth, beckmann:ALPHA, ggx:ALPHA, table:FILE")
+    if kind in ("beckmann", "ggx"):
+        try:
+            alpha = float(arg)
+        except ValueError:
+            raise UsageError(f"{field} = {spec!r}: the roughness after '{kind}:' must be a number in (0, 2]") from None
+        if not (0 < alpha <= 2):
+            raise UsageError(f"{field} = {spec!r}: roughness {alpha:g} is outside the allowed range (0, 2]")
+        return Rough(Beckmann(alpha) if kind == "beckmann" else GGX(alpha))
+    if kind == "table":
+        raise UsageError(f"{field} = {spec!r}: tabulated reliefs are not implemented yet; allowed: smooth, beckmann:ALPHA, ggx:ALPHA")
+    raise UsageError(f"{field} = {spec!r} is not a surface; allowed: smooth, beckmann:ALPHA, ggx:ALPHA")
 
 
 def _settings(case: dict, preset: str) -> dict:
