@@ -495,7 +495,7 @@ def walk(
         counts = counts.at[lanes.code, lanes.m].add(hits)
         steps = steps + jnp.sum(jnp.where(lanes.done, lanes.step, 0).astype(dtype))
         if grid is not None:
-            left = lanes.done & (lanes.code != INSIDE)
+            left = lanes.done & ((lanes.code == FRONT) | (lanes.code == BACK))
             # exit direction in air: Snell for the polar angle, azimuth unchanged
             # (smooth walk: the last direction inside is kept); the general walk
             # keeps the direction in air
