@@ -155,6 +155,36 @@ def paper_configurations(precision, target=0.003, gamma=1.5):
                 steps_per_photon=float(np.mean([float(e.steps_per_photon) for e in est])))
 
 
+def scene_variants(photons=200_000):
+    """Throughput of each scene structure on the PMMA plate (float32, 30 deg)."""
+    plate = dict(thickness=1.55, n=1.495, mu=0.155, kappa=0.001, g=0.75, incidence=30.0)
+    variants = {
+        "smooth, HG": dict(),
+        "smooth, GHG": dict(gamma=2.4),
+        "smooth, HG, angular": dict(grid=vsjax.AngularGrid()),
+        "GGX 0.1 faces, HG": dict(front=vsjax.Rough(vsjax.GGX(0.1)), back=vsjax.Rough(vsjax.GGX(0.1))),
+        "Beckmann 0.1 faces, HG": dict(front=vsjax.Rough(vsjax.Beckmann(0.1)), back=vsjax.Rough(vsjax.Beckmann(0.1))),
+        "GGX 0.1 faces, HG, angular": dict(front=vsjax.Rough(vsjax.GGX(0.1)), back=vsjax.Rough(vsjax.GGX(0.1)),
+                                           grid=vsjax.AngularGrid()),
+    }
+    rows = []
+    for name, extra in variants.items():
+        run = lambda: vsjax.forward(**plate, photons=photons, steps=4000, precision="float32", **extra)
+        t0 = time.perf_counter()
+        jax.block_until_ready(run().R)
+        first = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        e = run()
+        jax.block_until_ready(e.R)
+        dt = time.perf_counter() - t0
+        steps = float(e.steps_per_photon) * photons
+        rows.append(dict(scene=name, compile_s=max(first - dt, 0), run_s=dt, photon_steps_per_s=steps / dt,
+                         steps_per_photon=float(e.steps_per_photon), R=float(e.R), T=float(e.T)))
+        print(f"{name:28} compile {rows[-1]['compile_s']:5.2f} s  run {dt:6.3f} s  "
+              f"{rows[-1]['photon_steps_per_s']:9.3g} photon-steps/s  {float(e.steps_per_photon):6.1f} steps/photon")
+    return rows
+
+
 def smoothness(photons=50_000):
     """RMS second difference over 21 nearby parameter values, in standard errors."""
     base = dict(thickness=1.55, n=1.495, mu=0.155, kappa=0.001, g=0.75)
@@ -190,6 +220,8 @@ def main():
     print("== the paper's 12 configurations (3 plates x 10, 20, 30, 45 deg) at 0.3 % relative stderr")
     paper = [paper_configurations(p) for p in ("float32", "float64")]
     paper.append(paper_configurations("float32", gamma=2.4))
+    print("== scene variants (float32, PMMA plate at 30 deg): a scene pays only for what it uses")
+    variants = scene_variants(50_000 if args.quick else 200_000)
     print("== smoothness of the same-seed estimate")
     smooth = smoothness(20_000 if args.quick else 50_000)
 
@@ -199,6 +231,7 @@ def main():
                      cpu_model=_cpu_model()),
         date=time.strftime("%Y-%m-%d"), quick=args.quick, throughput=rows, mcml=mcml,
         residual_vs_steps=resid, steps_for_residual_1e3=needed, paper_configurations=paper, smoothness=smooth,
+        scene_variants=variants,
     )
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     with open(args.out, "w") as f:

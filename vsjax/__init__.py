@@ -6,6 +6,12 @@ import jax as _jax
 _jax.config.update("jax_enable_x64", True)
 
 from ._estimate import Estimate as Estimate, forward as forward, forward_batch as forward_batch, integrals as integrals
+from ._instrument import (
+    Goniometer as Goniometer,
+    IntegratingSphere as IntegratingSphere,
+    goniometer_integrals as goniometer_integrals,
+    sphere_values as sphere_values,
+)
 from ._interface import AbstractFace as AbstractFace, Rough as Rough, Smooth as Smooth, cos_snell as cos_snell, fresnel_r as fresnel_r
 from ._phase import (
     AbstractPhase as AbstractPhase,

@@ -76,6 +76,7 @@ from typing import Any
 
 import numpy as np
 
+from ._slab import check_range
 from ._walk import AngularGrid
 
 QUANTITIES = ("BRDF", "BTDF")
@@ -106,10 +107,7 @@ def _number(name: str, value: Any) -> float:
 
 def _check_range(name: str, value: Any, low: float, high: float, low_open=False, high_open=False) -> float:
     v = _number(name, value)
-    ok = (v > low if low_open else v >= low) and (v < high if high_open else v <= high)
-    if not ok:
-        lo, hi = ("(" if low_open else "[") + f"{low:g}", f"{high:g}" + (")" if high_open else "]")
-        raise ValueError(f"{name} = {value!r} must be in {lo}, {hi}")
+    check_range(name, v, low, high, low_open=low_open, high_open=high_open)
     return v
 
 
