@@ -119,6 +119,7 @@ The default rtol = 1e-7 gives bin averages to better than 1e-6 relative
 from __future__ import annotations
 
 import math
+import warnings
 from typing import Callable, NamedTuple
 
 import numpy as np
@@ -445,35 +446,46 @@ def projected_solid_angle(theta_edges_deg, phi_edges_deg) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------
-# adaptive tensor Gauss-Legendre over rectangles
+# quadrature: adaptive tensor Gauss-Legendre on mapped pieces
 # ----------------------------------------------------------------------------
 def _gl01(order: int):
     x, w = np.polynomial.legendre.leggauss(order)
     return 0.5 * (x + 1.0), 0.5 * w
 
 
-def _rect_quad(func, u0, u1, v0, v1, order, chunk_points=1 << 18):
+def _smooth(x):
+    return x * x * (3.0 - 2.0 * x)
+
+
+def _dsmooth(x):
+    return 6.0 * x * (1.0 - x)
+
+
+def _rect_quad(func, s0, s1, t0, t1, pid, order, chunk_points=1 << 18):
+    """Tensor Gauss-Legendre over rectangles; func(S, T, pid) with arrays of
+    shape (P, order, order) and pid of shape (P, 1, 1)."""
     x, w = _gl01(order)
     W = w[:, None] * w[None, :]
-    out = np.empty(u0.shape[0])
+    out = np.empty(s0.shape[0])
     step = max(1, chunk_points // (order * order))
-    for s in range(0, u0.shape[0], step):
-        sl = slice(s, s + step)
-        du = (u1[sl] - u0[sl])[:, None, None]
-        dv = (v1[sl] - v0[sl])[:, None, None]
-        U = u0[sl][:, None, None] + du * x[None, :, None]
-        V = v0[sl][:, None, None] + dv * x[None, None, :]
-        U, V = np.broadcast_arrays(U, V)
-        vals = func(U, V)
-        out[sl] = np.einsum("pij,ij->p", vals, W) * (du * dv)[:, 0, 0]
+    for a in range(0, s0.shape[0], step):
+        sl = slice(a, a + step)
+        ds = (s1[sl] - s0[sl])[:, None, None]
+        dt = (t1[sl] - t0[sl])[:, None, None]
+        S = s0[sl][:, None, None] + ds * x[None, :, None]
+        T = t0[sl][:, None, None] + dt * x[None, None, :]
+        S, T = np.broadcast_arrays(S, T)
+        vals = func(S, T, pid[sl][:, None, None])
+        out[sl] = np.einsum("pij,ij->p", vals, W) * (ds * dt)[:, 0, 0]
     return out
 
 
-def _adaptive_quad(func: Callable, panels: np.ndarray, owner: np.ndarray,
-                   n_owner: int, owner_measure: np.ndarray, *, order: int,
-                   rtol: float, atol: float, max_levels: int):
-    """Integrate func(u, v) over rectangles panels[k] = (u0, u1, v0, v1),
-    summed per owner.  Returns (integral, error estimate, converged).
+def _adaptive_quad(func: Callable, panels: np.ndarray, pid: np.ndarray,
+                   piece_owner: np.ndarray, n_owner: int,
+                   owner_measure: np.ndarray, *, order: int, rtol: float,
+                   atol: float, max_levels: int):
+    """Integrate func over rectangles panels[k] = (s0, s1, t0, t1) of piece
+    pid[k], summed per owner (bin).  Returns (integral, error, converged).
 
     Each level every active panel is compared with the sum over its four
     children (e = |fine - coarse|).  Per owner the error budget is
@@ -483,22 +495,25 @@ def _adaptive_quad(func: Callable, panels: np.ndarray, owner: np.ndarray,
     and the others are split.  The accepted value is the children's sum.
     """
     panels = np.asarray(panels, dtype=float)
-    owner = np.asarray(owner)
-    coarse = _rect_quad(func, *panels.T, order)
+    pid = np.asarray(pid)
+    coarse = _rect_quad(func, *panels.T, pid, order)
     total = np.zeros(n_owner)
     err = np.zeros(n_owner)
     converged = True
     for level in range(max_levels + 1):
         if panels.shape[0] == 0:
             break
-        u0, u1, v0, v1 = panels.T
-        um = 0.5 * (u0 + u1)
-        vm = 0.5 * (v0 + v1)
+        owner = piece_owner[pid]
+        s0, s1, t0, t1 = panels.T
+        sm = 0.5 * (s0 + s1)
+        tm = 0.5 * (t0 + t1)
         kids = np.stack([
-            np.stack([u0, um, v0, vm], -1), np.stack([um, u1, v0, vm], -1),
-            np.stack([u0, um, vm, v1], -1), np.stack([um, u1, vm, v1], -1),
+            np.stack([s0, sm, t0, tm], -1), np.stack([sm, s1, t0, tm], -1),
+            np.stack([s0, sm, tm, t1], -1), np.stack([sm, s1, tm, t1], -1),
         ], axis=1)  # (P, 4, 4)
-        kv = _rect_quad(func, *kids.reshape(-1, 4).T, order).reshape(-1, 4)
+        kpid = np.repeat(pid, 4)
+        kv = _rect_quad(func, *kids.reshape(-1, 4).T, kpid,
+                        order).reshape(-1, 4)
         fine = kv.sum(axis=1)
         e = np.abs(fine - coarse)
         estimate = total + np.bincount(owner, weights=fine, minlength=n_owner)
@@ -509,11 +524,9 @@ def _adaptive_quad(func: Callable, panels: np.ndarray, owner: np.ndarray,
         if not np.all(ok):
             idx = np.flatnonzero(~ok)
             srt = idx[np.lexsort((e[idx], owner[idx]))]
-            o_s = owner[srt]
-            cut = np.flatnonzero(np.diff(o_s)) + 1
+            cut = np.flatnonzero(np.diff(owner[srt])) + 1
             for grp in np.split(srt, cut):
-                b = 0.5 * budget[owner[grp[0]]]
-                acc = np.cumsum(e[grp]) <= b
+                acc = np.cumsum(e[grp]) <= 0.5 * budget[owner[grp[0]]]
                 ok[grp[acc]] = True
         if level == max_levels:
             converged = bool(np.all(ok))
@@ -523,18 +536,141 @@ def _adaptive_quad(func: Callable, panels: np.ndarray, owner: np.ndarray,
         bad = ~ok
         panels = kids[bad].reshape(-1, 4)
         coarse = kv[bad].reshape(-1)
-        owner = np.repeat(owner[bad], 4)
+        pid = np.repeat(pid[bad], 4)
     return total, err, converged
 
 
-def _split(lo: float, hi: float, max_width: float) -> np.ndarray:
-    n = max(1, int(math.ceil((hi - lo) / max_width - 1e-9)))
-    return np.linspace(lo, hi, n + 1)
+def _circle_phi(theta, kappa, sin_ti, cos_ti):
+    """Azimuth phi* in [0, pi] where the direction (theta, phi*) lies on the
+    circle {v: wi.v = kappa} around wi = (-sin ti, 0, cos ti)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x = (cos_ti * np.cos(theta) - kappa) / (sin_ti * np.sin(theta))
+    return np.arccos(np.clip(np.nan_to_num(x, nan=1.0), -1.0, 1.0))
+
+
+class _Pieces(NamedTuple):
+    u0: np.ndarray      # outer (theta) interval
+    u1: np.ndarray
+    lo_kind: np.ndarray  # 0: constant phi = lo_val; 1: circle kappa = lo_val
+    lo_val: np.ndarray
+    hi_kind: np.ndarray
+    hi_val: np.ndarray
+    owner: np.ndarray
+    ns: np.ndarray       # initial panels along s and t
+    nt: np.ndarray
+
+
+def _build_pieces(te, pe, theta_i, circles, theta_breaks, width_fn):
+    """Cut the bins te x pe (radians) into pieces whose edges follow the
+    theta breakpoints and the circles wi.v = kappa (where the integrand has
+    kinks or square-root singularities), so that after the smoothstep maps
+    every piece's integrand is smooth."""
+    st, ct = math.sin(theta_i), math.cos(theta_i)
+    circles = [k for k in circles if -1.0 < k < 1.0]
+    theta_breaks = list(theta_breaks)
+    if st < 1e-12:  # circles around the pole are theta = const lines
+        theta_breaks += [math.acos(k) for k in circles]
+        circles = []
+    rows = []
+    npp = pe.size - 1
+    for k in range(npp):
+        p0, p1 = float(pe[k]), float(pe[k + 1])
+        col = []
+        for kap in circles:
+            for pb in {p0, p1, 0.0, math.pi}:
+                A, B = ct, st * math.cos(pb)
+                R, dl = math.hypot(A, B), math.atan2(B, A)
+                if abs(kap) <= R:
+                    ac = math.acos(kap / R)
+                    for t in (-dl + ac, -dl - ac, -dl + ac + 2 * math.pi,
+                              -dl - ac + 2 * math.pi):
+                        if 0.0 <= t <= math.pi / 2:
+                            col.append(t)
+        for j in range(te.size - 1):
+            a0, b0 = float(te[j]), float(te[j + 1])
+            br = [a0] + sorted(t for t in theta_breaks + col
+                               if a0 + 1e-12 < t < b0 - 1e-12) + [b0]
+            br = [br[0]] + [t for i, t in enumerate(br[1:], 1)
+                            if t - br[i - 1] > 1e-12]
+            br[-1] = b0
+            for a, b in zip(br[:-1], br[1:]):
+                mid = 0.5 * (a + b)
+                act = []
+                for kap in circles:
+                    ph = float(_circle_phi(mid, kap, st, ct))
+                    if p0 + 1e-12 < ph < p1 - 1e-12:
+                        act.append((ph, kap))
+                act.sort()
+                bounds = [(0, p0)] + [(1, kap) for _, kap in act] + [(0, p1)]
+                w = width_fn(a, b)
+                ns = max(1, int(math.ceil(1.5 * (b - a) / w)))
+                for (lk, lv), (hk, hv) in zip(bounds[:-1], bounds[1:]):
+                    th = np.array([a, mid, b])
+                    lo = lv if lk == 0 else _circle_phi(th, lv, st, ct)
+                    hi = hv if hk == 0 else _circle_phi(th, hv, st, ct)
+                    dphi = float(np.max(np.asarray(hi) - np.asarray(lo)))
+                    nt = max(1, int(math.ceil(1.5 * dphi * math.sin(b) / w)))
+                    rows.append((a, b, lk, lv, hk, hv, j * npp + k, ns, nt))
+    r = np.array(rows, dtype=float)
+    return _Pieces(r[:, 0], r[:, 1], r[:, 2].astype(int), r[:, 3],
+                   r[:, 4].astype(int), r[:, 5], r[:, 6].astype(int),
+                   r[:, 7].astype(int), r[:, 8].astype(int))
+
+
+def _integrate_bins(g, te, pe, theta_i, circles, theta_breaks, width_fn,
+                    owner_measure, *, order, rtol, atol, max_levels):
+    """Integrate g(theta, phi) dtheta dphi over each bin te x pe (radians).
+    Returns (integral per bin (flat), error per bin)."""
+    P = _build_pieces(te, pe, theta_i, circles, theta_breaks, width_fn)
+    st, ct = math.sin(theta_i), math.cos(theta_i)
+    panels, pids = [], []
+    for i in range(P.u0.size):
+        se = np.linspace(0.0, 1.0, P.ns[i] + 1)
+        tt = np.linspace(0.0, 1.0, P.nt[i] + 1)
+        S0, T0 = np.meshgrid(se[:-1], tt[:-1], indexing="ij")
+        S1, T1 = np.meshgrid(se[1:], tt[1:], indexing="ij")
+        panels.append(np.stack([S0.ravel(), S1.ravel(), T0.ravel(),
+                                T1.ravel()], -1))
+        pids.append(np.full(S0.size, i))
+    panels = np.concatenate(panels)
+    pids = np.concatenate(pids)
+
+    def bound(u, kind, val):
+        return np.where(kind == 0, val, _circle_phi(u, val, st, ct))
+
+    def func(S, T, pid):
+        u0, u1 = P.u0[pid], P.u1[pid]
+        u = u0 + (u1 - u0) * _smooth(S)
+        ju = (u1 - u0) * _dsmooth(S)
+        lo = bound(u, P.lo_kind[pid], P.lo_val[pid])
+        hi = bound(u, P.hi_kind[pid], P.hi_val[pid])
+        v = lo + (hi - lo) * _smooth(T)
+        jv = (hi - lo) * _dsmooth(T)
+        return g(u, v) * ju * jv
+
+    n_owner = (te.size - 1) * (pe.size - 1)
+    tot, err, conv = _adaptive_quad(func, panels, pids, P.owner, n_owner,
+                                    owner_measure, order=order, rtol=rtol,
+                                    atol=atol, max_levels=max_levels)
+    if not conv:
+        warnings.warn("microfacet_reference: quadrature did not reach the "
+                      "requested tolerance (max_levels)", RuntimeWarning,
+                      stacklevel=3)
+    return tot, err
 
 
 def _lobe_width(alpha: float, n_i: float, n_t: float, transmitted: bool):
+    """Smallest angular magnification of a facet tilt into the exit
+    direction (2 for reflection, |1 - n_i/n_t| for refraction) times alpha."""
     k = abs(1.0 - n_i / n_t) if transmitted else 2.0
     return max(alpha * k, 1e-6)
+
+
+def _critical_cos(n_i: float, n_t: float):
+    """cos of the critical angle on the n_i side, or None (n_i < n_t)."""
+    if n_i <= n_t:
+        return None
+    return math.sqrt(1.0 - (n_t / n_i) ** 2)
 
 
 # ----------------------------------------------------------------------------
@@ -545,13 +681,14 @@ class BinnedScattering(NamedTuple):
 
     reflected, transmitted: bin-averaged single-scattering BRDF / BTDF
         [sr^-1] = (power fraction leaving through the bin, both phi and -phi)
-        / (bin projected solid angle); the projected-solid-angle average of
-        f |cos theta_o|-weighted, i.e. what a goniometer reports as BRDF.
+        / (bin projected solid angle), i.e. the projected-solid-angle average
+        of f over the bin (what a goniometer with that aperture reports).
     reflected_fraction, transmitted_fraction: power fraction of the incident
         beam leaving through the bin (sums to R_ss, T_ss over a hemisphere).
     projected_solid_angle: [sr], both phi and -phi counted.
-    reflected_error, transmitted_error: quadrature error estimates on the
-        bin averages (conservative: |coarse - fine| of accepted panels).
+    reflected_error, transmitted_error: quadrature error estimates of the
+        bin averages (conservative: sum of |coarse - fine| of the accepted
+        panels, while the finer value is the one kept).
     """
     reflected: np.ndarray
     transmitted: np.ndarray
@@ -575,69 +712,89 @@ def _binned_one(theta_i_deg, n_i, n_t, alpha, distribution, theta_edges_deg,
         raise ValueError("theta edges must lie in [0, 90] deg")
     if pe[0] < 0 or pe[-1] > math.pi + 1e-12:
         raise ValueError("phi edges must lie in [0, 180] deg")
+    te = np.clip(te, 0.0, math.pi / 2)
+    pe = np.clip(pe, 0.0, math.pi)
+    theta_i = math.radians(float(theta_i_deg))
+    if not 0.0 <= theta_i < math.pi / 2:
+        raise ValueError("theta_i must lie in [0, 90) deg")
     wi = incident_direction(theta_i_deg)
     d = _distribution(distribution)
-    wdt = panel_width if panel_width is not None else \
-        2.0 * _lobe_width(alpha, n_i, n_t, transmitted)
-    wdt = min(wdt, math.radians(10.0))
-    rows = []
-    nt, npp = te.size - 1, pe.size - 1
-    for j in range(nt):
-        tj = _split(te[j], te[j + 1], wdt)
-        sin_max = math.sin(te[j + 1])
-        for k in range(npp):
-            pk = _split(pe[k], pe[k + 1], wdt / max(sin_max, wdt))
-            b = j * npp + k
-            T0, P0 = np.meshgrid(tj[:-1], pk[:-1], indexing="ij")
-            T1, P1 = np.meshgrid(tj[1:], pk[1:], indexing="ij")
-            rows.append(np.stack([T0.ravel(), T1.ravel(), P0.ravel(),
-                                  P1.ravel(), np.full(T0.size, b)], -1))
-    rows = np.concatenate(rows)
-    panels, owner = rows[:, :4], rows[:, 4].astype(int)
-    # integral of cos sin dtheta dphi over each (half) bin
+    a = float(alpha)
+    if panel_width is None:
+        panel_width = 2.0 * _lobe_width(a, n_i, n_t, transmitted)
+    wdt = min(float(panel_width), math.radians(10.0))
+    circles, breaks = [], []
+    cc = _critical_cos(n_i, n_t)
+    if transmitted:
+        s_t = n_i / n_t * math.sin(theta_i)
+        if s_t < 1.0:
+            breaks.append(math.asin(s_t))          # refracted direction
+        z_h0 = n_i / n_t * math.cos(theta_i)       # h_t,z = 0 line (GGX jump)
+        if z_h0 < 1.0:
+            breaks.append(math.acos(z_h0))
+    else:
+        breaks.append(theta_i)                     # specular direction
+        if cc is not None:
+            circles.append(2.0 * cc * cc - 1.0)    # TIR edge, wi.wo = cos 2b_c
     half_psa = 0.5 * projected_solid_angle(theta_edges_deg,
                                            phi_edges_deg).ravel()
 
-    def integrand(t, p):
-        st, ct = np.sin(t), np.cos(t)
-        wo = np.stack([st * np.cos(p), st * np.sin(p),
-                       -ct if transmitted else ct], -1)
+    def g(t, p):
+        s, c = np.sin(t), np.cos(t)
+        wo = np.stack([s * np.cos(p), s * np.sin(p), -c if transmitted else c],
+                      -1)
         if transmitted:
-            f = bsdf_transmission(wi, wo, n_i, n_t, alpha, d, g2=g2,
+            f = bsdf_transmission(wi, wo, n_i, n_t, a, d, g2=g2,
                                   beckmann_g1=beckmann_g1)
         else:
-            f = bsdf_reflection(wi, wo, n_i, n_t, alpha, d, g2=g2,
+            f = bsdf_reflection(wi, wo, n_i, n_t, a, d, g2=g2,
                                 beckmann_g1=beckmann_g1)
-        return f * ct * st
+        return f * c * s
 
-    tot, err, _ = _adaptive_quad(integrand, panels, owner, nt * npp,
-                                 half_psa, order=order, rtol=rtol, atol=atol,
-                                 max_levels=max_levels)
-    avg = (tot / half_psa).reshape(nt, npp)
-    return avg, (2.0 * tot).reshape(nt, npp), (err / half_psa).reshape(nt, npp)
+    tot, err = _integrate_bins(g, te, pe, theta_i, circles, breaks,
+                               lambda lo, hi: wdt, half_psa, order=order,
+                               rtol=rtol, atol=atol, max_levels=max_levels)
+    shape = (te.size - 1, pe.size - 1)
+    return ((tot / half_psa).reshape(shape), (2.0 * tot).reshape(shape),
+            (err / half_psa).reshape(shape))
+
+
+_BINNED_DEFAULTS = dict(g2="separable", beckmann_g1="exact", order=6,
+                        rtol=1e-7, atol=1e-13, max_levels=16,
+                        panel_width=None)
+
+
+def _binned_kw(kw):
+    unknown = set(kw) - set(_BINNED_DEFAULTS)
+    if unknown:
+        raise TypeError(f"unexpected keyword(s) {sorted(unknown)}")
+    out = dict(_BINNED_DEFAULTS)
+    out.update(kw)
+    return out
 
 
 def binned_scattering(theta_i_deg: float, n_i: float, n_t: float,
                       alpha: float, distribution: str, theta_edges_deg,
-                      phi_edges_deg, *, g2: str = "separable",
-                      beckmann_g1: str = "exact", order: int = 6,
-                      rtol: float = 1e-7, atol: float = 1e-13,
-                      max_levels: int = 14,
-                      panel_width: float | None = None) -> BinnedScattering:
+                      phi_edges_deg, **kw) -> BinnedScattering:
     """Single-scattering reflected and transmitted power per unit projected
     solid angle, averaged over exit bins, for a collimated beam incident at
-    ``theta_i_deg`` from the n_i side.
+    ``theta_i_deg`` from the n_i side (``alpha``: roughness,
+    ``distribution``: "beckmann" or "ggx").
 
     ``theta_edges_deg``: polar-angle edges in [0, 90] (from +z for
     reflection, from -z for transmission); ``phi_edges_deg``: azimuth edges
-    in [0, 180], phi = 0 forward, both phi and -phi folded in.
-    ``order``: Gauss-Legendre points per panel and axis; ``rtol``/``atol``:
-    per-bin tolerances (atol in sr^-1 on the bin average); ``panel_width``:
-    initial maximal panel width [rad] (default 2 alpha k, see module doc).
+    in [0, 180], phi = 0 forward, each bin also counting its mirror image
+    [-p1, -p0].  Returns a :class:`BinnedScattering`.
+
+    Keywords: ``g2`` ("separable" | "height_correlated"), ``beckmann_g1``
+    ("exact" | "rational"), ``order`` (Gauss-Legendre points per panel and
+    axis, 6), ``rtol`` (per-bin relative tolerance, 1e-7), ``atol``
+    (absolute tolerance on bin averages [sr^-1], 1e-13), ``max_levels``
+    (panel halvings, 16), ``panel_width`` (initial maximal panel width
+    [rad], default 2 alpha k, see the module docstring).
     """
     _check_indices(n_i, n_t)
-    kw = dict(g2=g2, beckmann_g1=beckmann_g1, order=order, rtol=rtol,
-              atol=atol, max_levels=max_levels, panel_width=panel_width)
+    kw = _binned_kw(kw)
     r, rf, re = _binned_one(theta_i_deg, n_i, n_t, alpha, distribution,
                             theta_edges_deg, phi_edges_deg, False, **kw)
     t, tf, tr = _binned_one(theta_i_deg, n_i, n_t, alpha, distribution,
@@ -665,16 +822,6 @@ def binned_transmission(theta_i_deg, n_i, n_t, alpha, distribution,
                        **_binned_kw(kw))[0]
 
 
-def _binned_kw(kw):
-    out = dict(g2="separable", beckmann_g1="exact", order=6, rtol=1e-7,
-               atol=1e-13, max_levels=14, panel_width=None)
-    unknown = set(kw) - set(out)
-    if unknown:
-        raise TypeError(f"unexpected keyword(s) {sorted(unknown)}")
-    out.update(kw)
-    return out
-
-
 # ----------------------------------------------------------------------------
 # hemispherical totals
 # ----------------------------------------------------------------------------
@@ -689,8 +836,8 @@ class SingleScatteringTotals(NamedTuple):
 
 
 def _refract(wi, h, n_i, n_t):
-    """Refracted direction (pointing away on the n_t side) of wi by facet h
-    (wi.h > 0); NaN-free, ``tir`` flags total internal reflection."""
+    """Refraction of wi by the facet h (wi.h > 0): the exit direction on the
+    n_t side (pointing away from the surface) and a TIR flag."""
     c = _dot(wi, h)
     eta = n_i / n_t
     k = 1.0 - eta * eta * (1.0 - c * c)
@@ -703,49 +850,56 @@ def _refract(wi, h, n_i, n_t):
 def hemispherical_totals(theta_i_deg: float, n_i: float, n_t: float,
                          alpha: float, distribution: str, *,
                          g2: str = "separable", beckmann_g1: str = "exact",
-                         method: str = "half_vector", order: int = 8,
-                         rtol: float = 1e-9, atol: float = 1e-13,
+                         method: str = "half_vector", order: int = 6,
+                         rtol: float = 1e-8, atol: float = 1e-14,
                          max_levels: int = 16) -> SingleScatteringTotals:
-    """Single-scattering albedo split: R_ss, T_ss, 1 - R_ss - T_ss.
+    """Single-scattering albedo split for a collimated beam at
+    ``theta_i_deg`` from the n_i side: R_ss, T_ss, 1 - R_ss - T_ss.
 
-    ``method="half_vector"``: integral over microfacet normals m of
-    {F, 1 - F}(wi.m) G2 D(m) (wi.m) / wi_z with wo the reflection /
-    refraction of wi by m (independent of the exit-space Jacobians);
+    ``method="half_vector"`` (default): integral over microfacet normals m
+    of {F, 1 - F}(wi.m) G2(wi, wo, m) D(m) (wi.m) / wi_z, wo being the
+    reflection / refraction of wi by m (no exit-space Jacobian involved);
     ``method="exit"``: integral of f |wo_z| over exit directions (one
     hemisphere-sized bin of :func:`binned_scattering`).
     """
     _check_indices(n_i, n_t)
     d = _distribution(distribution)
+    a = float(alpha)
     if method == "exit":
-        res = binned_scattering(theta_i_deg, n_i, n_t, alpha, d, [0.0, 90.0],
+        res = binned_scattering(theta_i_deg, n_i, n_t, a, d, [0.0, 90.0],
                                 [0.0, 180.0], g2=g2, beckmann_g1=beckmann_g1,
-                                rtol=rtol, atol=atol, max_levels=max_levels)
+                                order=order, rtol=rtol, atol=atol,
+                                max_levels=max_levels)
         R = float(res.reflected_fraction[0, 0])
         T = float(res.transmitted_fraction[0, 0])
-        return SingleScatteringTotals(R, T, 1.0 - R - T,
-                                      float(res.reflected_error[0, 0] * math.pi),
-                                      float(res.transmitted_error[0, 0]
-                                            * math.pi))
+        return SingleScatteringTotals(
+            R, T, 1.0 - R - T, float(res.reflected_error[0, 0] * math.pi),
+            float(res.transmitted_error[0, 0] * math.pi))
     if method != "half_vector":
         raise ValueError("method must be 'half_vector' or 'exit'")
+    theta_i = math.radians(float(theta_i_deg))
+    if not 0.0 <= theta_i < math.pi / 2:
+        raise ValueError("theta_i must lie in [0, 90) deg")
     wi = incident_direction(theta_i_deg)
-    # theta_m edges: fine steps up to 8 alpha, then geometric growth
-    a = float(alpha)
-    fine_end = min(math.pi / 2, 8.0 * a)
-    edges = list(np.linspace(0.0, fine_end, 17))
-    while edges[-1] < math.pi / 2:
-        edges.append(min(math.pi / 2, edges[-1] * 1.5))
-    edges = np.asarray(edges)
-    pe = np.linspace(0.0, math.pi, 9)
-    T0, P0 = np.meshgrid(edges[:-1], pe[:-1], indexing="ij")
-    T1, P1 = np.meshgrid(edges[1:], pe[1:], indexing="ij")
-    panels = np.stack([T0.ravel(), T1.ravel(), P0.ravel(), P1.ravel()], -1)
-    owner = np.zeros(panels.shape[0], dtype=int)
+    # graded theta_m breakpoints around the peak of D at m = z
+    breaks, t = [], a / 4.0
+    while t < math.pi / 2:
+        breaks.append(t)
+        t *= 2.0
+    circles = [0.0]                        # wi.m = 0: facets seen edge-on
+    cc = _critical_cos(n_i, n_t)
+    if cc is not None:
+        circles.append(cc)                 # wi.m = cos(critical): TIR edge
+    te = np.array([0.0, math.pi / 2])
+    pe = np.array([0.0, math.pi])
+
+    def width(lo, hi):
+        return max(a / 2.0, lo / 2.0)
 
     def make(which):
-        def integrand(t, p):
-            st = np.sin(t)
-            m = np.stack([st * np.cos(p), st * np.sin(p), np.cos(t)], -1)
+        def g(t, p):
+            s = np.sin(t)
+            m = np.stack([s * np.cos(p), s * np.sin(p), np.cos(t)], -1)
             c = _dot(wi, m)
             F = fresnel_dielectric(c, n_i, n_t)
             if which == "R":
@@ -755,16 +909,17 @@ def hemispherical_totals(theta_i_deg: float, n_i: float, n_t: float,
                 wo, tir = _refract(wi, m, n_i, n_t)
                 w = np.where(tir, 0.0, 1.0 - F)
             G = smith_g2(wi, wo, m, a, d, g2, beckmann_g1)
-            val = w * G * ndf(m, a, d) * c / wi[2] * st
+            val = w * G * ndf(m, a, d) * c / wi[2] * s
             # factor 2: phi_m in [0, pi] stands for [-pi, pi]
             return np.where(c > 0, 2.0 * val, 0.0)
-        return integrand
+        return g
 
     out = []
     for which in ("R", "T"):
-        tot, err, _ = _adaptive_quad(make(which), panels, owner, 1,
-                                     np.ones(1), order=order, rtol=rtol,
-                                     atol=atol, max_levels=max_levels)
+        tot, err = _integrate_bins(make(which), te, pe, theta_i, circles,
+                                   breaks, width, np.ones(1), order=order,
+                                   rtol=rtol, atol=atol,
+                                   max_levels=max_levels)
         out.append((float(tot[0]), float(err[0])))
     (R, eR), (T, eT) = out
     return SingleScatteringTotals(R, T, 1.0 - R - T, eR, eT)

@@ -290,7 +290,6 @@ def test_bad_input_is_refused_with_the_field_named(field, value, name):
 
 def test_new_parameter_values_do_not_recompile(monkeypatch):
     """Fitted numbers are traced arrays: new mu, kappa, g values reuse one trace."""
-    traced = eqx.filter_jit(eqx.debug.assert_max_traces(walk, max_traces=1))
-    monkeypatch.setattr(_estimate, "_jit_walk", traced)
+    monkeypatch.setattr(_estimate, "walk", eqx.debug.assert_max_traces(walk, max_traces=1))
     for mu, kappa, g in ((0.1, 0.01, 0.5), (0.2, 0.02, 0.6), (0.3, 0.0, -0.2)):
-        vsjax.forward(1.0, 1.495, mu, kappa, g, photons=500, steps=50)
+        vsjax.forward(1.0, 1.495, mu, kappa, g, photons=517, steps=53)

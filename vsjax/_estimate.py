@@ -128,9 +128,6 @@ def estimate(tally: WalkTally, kappa: Array, config: Walk) -> Estimate:
     )
 
 
-_jit_walk = eqx.filter_jit(walk)
-
-
 @eqx.filter_jit
 def _jit_walk_batch(config, tau, n, nu_in, phase, key, kappa, photons=None):
     """Cases one after another in one compiled call.
@@ -200,13 +197,11 @@ def forward(
     **Returns:** an `Estimate`.
     """
     check_forward_args(thickness, n, mu, kappa, g, gamma, incidence, photons, steps)
-    config = _walk_config(photons, steps, lanes, grid, incidence, precision, front, back)
-    dtype = config.dtype
-    tau = jnp.asarray(thickness / mu, dtype)
-    nu_in = jnp.asarray(math.cos(math.radians(incidence)), dtype)
-    phase = _phase_for(jnp.asarray(g, dtype), jnp.asarray(gamma, dtype))
-    tally = _jit_walk(config, tau, jnp.asarray(n, dtype), nu_in, phase, jax.random.key(seed), jnp.asarray(kappa, dtype))
-    return estimate(tally, kappa, config)
+    case = dict(thickness=thickness, n=n, mu=mu, kappa=kappa, g=g, gamma=gamma, incidence=incidence)
+    return forward_batch(
+        [case], photons=photons, steps=steps, seed=seed, precision=precision, grid=grid, lanes=lanes,
+        front=front, back=back,
+    )[0]
 
 
 CASE_FIELDS = ("thickness", "n", "mu", "kappa", "g", "gamma", "incidence")
@@ -224,7 +219,7 @@ def forward_batch(
     front=Smooth(),
     back=Smooth(),
 ) -> list[Estimate]:
-    """Many forward models in one compiled, vectorised call (common random numbers).
+    """Many forward models in one compiled call, with common random numbers.
 
     **Arguments:** `cases`, a list of dicts with the keys of `forward`'s physical
     arguments (`gamma` defaults to 1.5, `incidence` to 0); the rest as in `forward`,

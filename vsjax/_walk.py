@@ -46,6 +46,21 @@ NOTE: choices, measured on the paper's PMMA plate (tau = 10, n = 1.495, g = 0.75
   keep every lane busy.  Memory is bounded by the lane count for any photon count.
 - One step is either a face hit or an interaction (the next free path is drawn
   afresh after a reflection: exponential paths are memoryless).
+- Smoothness for the fits: with the same key, 21 values of mu spaced 0.3 percent
+  (g spaced 0.001) give R with an RMS second difference of 0.35 (0.45) standard
+  errors, against 2.45 for independent seeds; in kappa the estimate is a
+  polynomial, smooth to rounding.  Expected-value scoring of escapes (tallying
+  (1 - R_F) at every face hit) would smooth a little more, but a photon would
+  then end in many partial pieces and the exact integer counts, with their
+  any-kappa standard errors, would be lost; its variance gain is below the 13
+  percent of full splitting.
+
+Rough faces (`Rough` front or back) take the general step (`step_general`):
+a photon that reaches a face waits there (`pending`) and each meeting with the
+relief is one step; there is no folding (a relief has no critical angle) and the
+ballistic beam is not done analytically (a rough front scatters it), so MC
+photons start at the front face with weight 1 (or, behind a smooth front, with
+the weight 1 - R_F of the refracted beam).
 """
 
 import math
