@@ -293,3 +293,18 @@ def test_new_parameter_values_do_not_recompile(monkeypatch):
     monkeypatch.setattr(_estimate, "walk", eqx.debug.assert_max_traces(walk, max_traces=1))
     for mu, kappa, g in ((0.1, 0.01, 0.5), (0.2, 0.02, 0.6), (0.3, 0.0, -0.2)):
         vsjax.forward(1.0, 1.495, mu, kappa, g, photons=517, steps=53)
+
+
+def test_many_kappas_from_one_walk():
+    """One walk serves any number of kappa values (vmapped over the counts), and
+    each equals a separate forward model at that kappa with the same seed."""
+    config = Walk(n_photons=5000, n_steps=STEPS)
+    tally = eqx.filter_jit(walk)(config, jnp.asarray(10.0), jnp.asarray(1.495), jnp.asarray(1.0),
+                                 vsjax.HenyeyGreenstein(jnp.asarray(0.75)), jax.random.key(0), jnp.asarray(0.0))
+    kappas = jnp.asarray([0.0, 1e-3, 1e-2, 0.1, 1.0])
+    many = jax.vmap(lambda k: vsjax.integrals(tally, k))(kappas)
+    for i, k in enumerate(np.asarray(kappas)):
+        one = vsjax.forward(1.55, 1.495, 0.155, float(k), 0.75, photons=5000, steps=STEPS)
+        np.testing.assert_allclose(float(many["R"][i]), float(one.R), rtol=1e-12)
+        np.testing.assert_allclose(float(many["T"][i]), float(one.T), rtol=1e-12)
+    assert np.all(np.diff(np.asarray(many["R"])) < 0)  # more absorption, less reflection
