@@ -4,6 +4,7 @@ writes benchmarks/results/forward.json.
 
     python benchmarks/forward.py            # full (about 5 minutes on 2 cores)
     python benchmarks/forward.py --quick    # reduced grid (about 1 minute)
+    python benchmarks/forward.py --variants # only the scene-variant table
 
 Timings are wall-clock on this machine after compilation (the best of two
 runs); compile time is the first call minus a run.  Peak memory is the process's
@@ -203,8 +204,22 @@ def smoothness(photons=50_000):
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="reduced grid")
-    parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "forward.json"))
+    parser.add_argument("--out", default=None, help="JSON file (default: benchmarks/results/forward.json, "
+                        "or scene_variants.json with --variants)")
+    parser.add_argument("--variants", action="store_true", help="only the scene-variant table")
     args = parser.parse_args()
+    results = os.path.join(os.path.dirname(__file__), "results")
+    if args.variants:
+        print("== scene variants (float32, PMMA plate at 30 deg): a scene pays only for what it uses")
+        out = args.out or os.path.join(results, "scene_variants.json")
+        rows = scene_variants()
+        os.makedirs(os.path.dirname(out), exist_ok=True)
+        with open(out, "w") as f:
+            json.dump(dict(benchmark="scene_variants", vsjax_version=vsjax.__version__, jax_version=jax.__version__,
+                           cpu_model=_cpu_model(), date=time.strftime("%Y-%m-%d"), rows=rows), f, indent=1)
+        print(f"wrote {out}")
+        return
+    args.out = args.out or os.path.join(results, "forward.json")
     photon_counts = (10_000, 100_000) if args.quick else (10_000, 100_000, 1_000_000)
     step_caps = (2000,) if args.quick else (500, 2000, 8000)
 

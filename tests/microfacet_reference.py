@@ -480,6 +480,23 @@ def _rect_quad(func, s0, s1, t0, t1, pid, order, chunk_points=1 << 18):
     return out
 
 
+def _probe_nonzero(func, s0, s1, t0, t1, pid, n=9, chunk_points=1 << 18):
+    """True where func is nonzero at any point of an n x n grid reaching
+    (almost) to the panel edges and corners."""
+    x = np.linspace(1e-3, 1.0 - 1e-3, n)
+    out = np.zeros(s0.shape[0], dtype=bool)
+    step = max(1, chunk_points // (n * n))
+    for a in range(0, s0.shape[0], step):
+        sl = slice(a, a + step)
+        S = s0[sl][:, None, None] + (s1[sl] - s0[sl])[:, None, None] \
+            * x[None, :, None]
+        T = t0[sl][:, None, None] + (t1[sl] - t0[sl])[:, None, None] \
+            * x[None, None, :]
+        S, T = np.broadcast_arrays(S, T)
+        out[sl] = np.any(func(S, T, pid[sl][:, None, None]) != 0, axis=(1, 2))
+    return out
+
+
 def _adaptive_quad(func: Callable, panels: np.ndarray, pid: np.ndarray,
                    piece_owner: np.ndarray, n_owner: int,
                    owner_measure: np.ndarray, *, order: int, rtol: float,
@@ -487,12 +504,15 @@ def _adaptive_quad(func: Callable, panels: np.ndarray, pid: np.ndarray,
     """Integrate func over rectangles panels[k] = (s0, s1, t0, t1) of piece
     pid[k], summed per owner (bin).  Returns (integral, error, converged).
 
-    Each level every active panel is compared with the sum over its four
-    children (e = |fine - coarse|).  Per owner the error budget is
+    Each level the sum over the four children of every active panel (fine)
+    is compared with the panel's own value and with the panel integrated
+    with one more node per axis: e = max(|fine - coarse|, |fine - alt|).  Per owner the error budget is
     max(rtol |integral|, atol measure) minus the errors already accepted:
     if the active errors fit into it all are accepted, otherwise the panels
     with the smallest errors are accepted up to half of the remaining budget
-    and the others are split.  The accepted value is the children's sum.
+    and the others are split.  A panel that is zero at all these nodes but
+    not on a probe grid reaching to its edges is split as well.  The
+    accepted value is the children's sum.
     """
     panels = np.asarray(panels, dtype=float)
     pid = np.asarray(pid)
@@ -515,14 +535,24 @@ def _adaptive_quad(func: Callable, panels: np.ndarray, pid: np.ndarray,
         kv = _rect_quad(func, *kids.reshape(-1, 4).T, kpid,
                         order).reshape(-1, 4)
         fine = kv.sum(axis=1)
-        e = np.abs(fine - coarse)
+        # second, independent check: the parent with one more node per axis
+        # (a kink or jump can make parent and children agree by accident)
+        alt = _rect_quad(func, s0, s1, t0, t1, pid, order + 1)
+        e = np.maximum(np.abs(fine - coarse), np.abs(fine - alt))
+        # a panel that is zero at all nodes may still hold a sliver of the
+        # integrand's support (near a corner or an edge): probe it
+        zero = np.flatnonzero((coarse == 0) & (fine == 0) & (alt == 0))
+        suspect = np.zeros(e.shape, dtype=bool)
+        if zero.size:
+            suspect[zero] = _probe_nonzero(func, s0[zero], s1[zero], t0[zero],
+                                           t1[zero], pid[zero])
         estimate = total + np.bincount(owner, weights=fine, minlength=n_owner)
         target = np.maximum(rtol * np.abs(estimate), atol * owner_measure)
         budget = target - err
         esum = np.bincount(owner, weights=e, minlength=n_owner)
-        ok = (esum <= budget)[owner]
+        ok = (esum <= budget)[owner] & ~suspect
         if not np.all(ok):
-            idx = np.flatnonzero(~ok)
+            idx = np.flatnonzero(~ok & ~suspect)
             srt = idx[np.lexsort((e[idx], owner[idx]))]
             cut = np.flatnonzero(np.diff(owner[srt])) + 1
             for grp in np.split(srt, cut):

@@ -30,6 +30,8 @@ import jax.numpy as jnp
 from jax import Array
 from jax.scipy.special import erf, erfinv
 
+from ._fastmath import cos_2pi, sin_2pi
+
 # Newton-bisection iterations for the Beckmann visible-slope inversion: each halves
 # the bracket at worst, and Newton converges quadratically once inside it
 _BECKMANN_ITERATIONS = 12
@@ -138,9 +140,8 @@ class GGX(AbstractRelief):
         (a half-disk of it warped by the hemisphere's tilt)."""
         sin = jnp.sqrt(jnp.maximum(1 - nu * nu, 0))
         r = jnp.sqrt(u1)
-        angle = (2 * math.pi) * u2
-        t1 = r * jnp.cos(angle)
-        t2 = r * jnp.sin(angle)
+        t1 = r * cos_2pi(u2)
+        t2 = r * sin_2pi(u2)
         s = 0.5 * (1 + nu)
         t2 = (1 - s) * jnp.sqrt(jnp.maximum(1 - t1 * t1, 0)) + s * t2
         # the hemisphere point t1 e_across + t2 e_in + w v, with v = (sin, 0, nu),

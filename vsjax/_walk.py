@@ -63,7 +63,6 @@ photons start at the front face with weight 1 (or, behind a smooth front, with
 the weight 1 - R_F of the refracted beam).
 """
 
-import math
 
 import equinox as eqx
 import jax
@@ -72,6 +71,7 @@ from jax import Array, lax
 
 from . import _rng
 from ._interface import AbstractFace, Rough, Smooth, cos_snell, facet_scatter, fresnel_r
+from ._fastmath import cos_2pi, sin_2pi
 from ._phase import AbstractPhase
 
 # endings of a photon, the first index of `WalkTally.counts`; LOST: dropped by
@@ -206,32 +206,6 @@ def ballistic(tau: Array, n: Array, nu_in: Array) -> Ballistic:
     p_forward = 1 / (1 + r_in * e)
     weight = into * (-em1) * (1 + r_in * e) / (1 - rho)
     return Ballistic(r_spec, t_direct, weight, nu_t, p_forward, em1)
-
-
-def _sin_half_pi(x):
-    """sin(x) for |x| <= pi/2: Taylor polynomial in Horner form, truncation error
-    below 7e-10 (float32, to x^13) and 1.3e-16 (float64, to x^19)."""
-    x2 = x * x
-    p = jnp.ones_like(x)
-    for k in range(6 if x.dtype == jnp.float32 else 9, 0, -1):
-        p = 1 - x2 / ((2 * k) * (2 * k + 1)) * p
-    return x * p
-
-
-def cos_2pi(u):
-    """cos(2 pi u) for u in [0, 1].
-
-    NOTE: jnp.cos costs about as much as the rest of a step on the CPU (it is
-    not vectorised there); reduced to |x| <= pi/2 a polynomial is exact to
-    rounding and several times faster.  cos(2 pi u) = -sin(2 pi (1/4 - |u - 1/2|)).
-    """
-    return -_sin_half_pi((2 * math.pi) * (0.25 - jnp.abs(u - 0.5)))
-
-
-def sin_2pi(u):
-    """sin(2 pi u) for u in [0, 1], as cos(2 pi (u - 1/4)) wrapped into [0, 1]."""
-    v = u - 0.25
-    return cos_2pi(jnp.where(v < 0, v + 1, v))
 
 
 def _scatter(phase: AbstractPhase, ux, uy, uz, u_cos, u_azimuth, track_azimuth: bool):
