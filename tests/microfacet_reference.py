@@ -56,7 +56,7 @@ uses (``beckmann_g1="rational"``):
   G1 = chi+(...) (3.535 a + 2.181 a^2) / (1 + 2.276 a + 2.577 a^2) for a < 1.6,
   G1 = chi+(...) otherwise            (relative error < 0.35 percent).
   separable          G2 = G1(wi, m) G1(wo, m)                           [W07 23]
-  height-correlated  G2 = chi+ chi+ / (1 + Lambda(wi) + Lambda(wo))     [H14 99]
+  height-correlated  G2 = chi+ chi+ / (1 + Lambda(wi) + Lambda(wo))     [H14]
 (with ``beckmann_g1="rational"`` the height-correlated form uses
 Lambda = 1 / G1_rational - 1).
 
@@ -87,9 +87,9 @@ BTDF for light going from wi to wo, i.e. "power transport", Mitsuba's
 particle comes from).  Mitsuba's ``TransportMode.Radiance`` evaluates the
 BTDF for the REVERSED path (light arriving from wo, leaving along wi, wi
 being the direction to the sensor), which by the generalised reciprocity
-f_t(a->b) / n_b^2 = f_t(b->a) / n_a^2 [Veach 1997, 5.2] equals
-(n_i / n_t)^2 f_t(wi->wo) = f_t / eta^2 with eta = n_t / n_i.  That factor
-(n_i / n_t)^2, on transmission only, is the whole difference;
+f_t(a->b) / n_b^2 = f_t(b->a) / n_a^2 (E. Veach, PhD thesis 1997, ch. 5)
+equals (n_i / n_t)^2 f_t(wi->wo) = f_t / eta^2 with eta = n_t / n_i.  That
+factor (n_i / n_t)^2, on transmission only, is the whole difference;
 ``transport="radiance"`` applies it.  The power-transport f_t satisfies
 f_t(wi->wo) / n_t^2 = f_t(wo->wi) / n_i^2 (reversed call: ``wo`` as the
 incident direction in the n_t medium, indices swapped), the radiance-mode one
@@ -102,18 +102,32 @@ T_ss = integral f_t |wo_z| d omega_o; 1 - R_ss - T_ss >= 0 is the energy the
 single-scattering model loses (light blocked by masking-shadowing that a
 multiple-scattering model would redistribute).  It is >= 0 because G2 <= G1(wi)
 and integral G1(v, m) D(m) max(0, v.m) d omega_m = v_z exactly for Smith's
-Lambda [H14 eq. 18]; as alpha -> 0, R_ss -> F(theta_i) and T_ss -> 1 - F.
+Lambda [H14]; as alpha -> 0, R_ss -> F(theta_i) and T_ss -> 1 - F.
 
-Quadrature (``binned_scattering``, ``hemispherical_totals``): composite
-tensor Gauss-Legendre in (theta, phi) with adaptive 4-way panel splitting.
-A panel's estimate is accepted when it differs from the sum over its four
-children by less than its share (by parameter area) of
-max(rtol |bin integral|, atol x bin measure); the children's sum is kept.
-Initial panels are at most ``2 alpha k`` wide (k = 2 for reflection,
-k = |1 - n_i / n_t| for transmission, the smallest angular magnification of
-a facet tilt into the exit direction), so no lobe can hide between nodes.
-The default rtol = 1e-7 gives bin averages to better than 1e-6 relative
-(checked by doubling order and tightening rtol, alpha = 0.05 included).
+Quadrature (``binned_scattering``, ``hemispherical_totals``): adaptive
+composite tensor Gauss-Legendre (6 x 6 nodes per panel by default) in
+(theta, phi) of the exit direction (or of the microfacet normal for
+``method="half_vector"``).  Every bin is first cut into pieces whose edges
+follow the places where the integrand is not smooth: theta = const lines
+(the specular / refracted direction; the line h_t,z = 0 where the GGX f_t
+jumps; the a = 1.6 switch of the rational Beckmann G1) and circles
+wi.v = const around wi (the total-internal-reflection edge, a square-root
+singularity of F; for microfacet normals also wi.m = 0), whose phi(theta)
+become curved piece edges.  Each piece is mapped onto the unit square by a
+smoothstep 3 s^2 - 2 s^3 along both axes, which removes square-root
+behaviour at its edges.  The initial panels are graded: at most 2 alpha k
+wide next to the lobe centre (k = 2 for reflection, |1 - n_i / n_t| for
+transmission, the smallest angular magnification of a facet tilt into the
+exit direction, so that no lobe hides between nodes), wider away from it.
+A panel is split in four while its error estimate -- max(|children - panel|,
+|children - panel with one more node per axis|), or, for a panel that is 0
+at every node, the maximum on a 9 x 9 probe grid reaching its edges times
+its area -- does not fit the bin's budget max(rtol |I_bin|, atol x measure).
+Checked by doubling the order and tightening rtol by 100 (alpha = 0.05
+included): with the defaults (rtol 1e-7, atol 1e-13 sr^-1) bin averages are
+good to better than 1e-6 relative (typically 1e-8) in every bin above 1e-6
+of the peak and to 1e-13 sr^-1 absolute elsewhere; hemispherical totals to
+~1e-8 absolute (the exit-space and microfacet-space integrals agree so).
 """
 
 from __future__ import annotations
@@ -166,7 +180,8 @@ def _vec(v) -> np.ndarray:
 
 
 def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
+    return (a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1]
+            + a[..., 2] * b[..., 2])
 
 
 def _normalize(v: np.ndarray) -> np.ndarray:
@@ -253,7 +268,8 @@ def _g1_rational_a(a: np.ndarray) -> np.ndarray:
     """Walter's rational approximation of the Beckmann G1 (no chi+)."""
     with np.errstate(invalid="ignore", over="ignore"):
         af = np.where(np.isfinite(a), a, 0.0)
-        r = (3.535 * af + 2.181 * af * af) / (1.0 + 2.276 * af + 2.577 * af * af)
+        r = (3.535 * af + 2.181 * af * af) \
+            / (1.0 + 2.276 * af + 2.577 * af * af)
     return np.where(a >= 1.6, 1.0, r)
 
 
@@ -427,7 +443,8 @@ def incident_direction(theta_i_deg) -> np.ndarray:
     return np.stack([-np.sin(t), np.zeros_like(t), np.cos(t)], axis=-1)
 
 
-def exit_direction(theta_deg, phi_deg, transmitted: bool = False) -> np.ndarray:
+def exit_direction(theta_deg, phi_deg,
+                   transmitted: bool = False) -> np.ndarray:
     """wo = (sin t cos p, sin t sin p, +cos t) (reflection) or -cos t
     (transmission, theta measured from -z); phi = 0 is the forward side."""
     t = np.radians(np.asarray(theta_deg, dtype=float))
@@ -480,11 +497,10 @@ def _rect_quad(func, s0, s1, t0, t1, pid, order, chunk_points=1 << 18):
     return out
 
 
-def _probe_nonzero(func, s0, s1, t0, t1, pid, n=9, chunk_points=1 << 18):
-    """True where func is nonzero at any point of an n x n grid reaching
-    (almost) to the panel edges and corners."""
+def _probe_max(func, s0, s1, t0, t1, pid, n=9, chunk_points=1 << 18):
+    """max |func| on an n x n grid reaching (almost) to the panel edges."""
     x = np.linspace(1e-3, 1.0 - 1e-3, n)
-    out = np.zeros(s0.shape[0], dtype=bool)
+    out = np.zeros(s0.shape[0])
     step = max(1, chunk_points // (n * n))
     for a in range(0, s0.shape[0], step):
         sl = slice(a, a + step)
@@ -493,7 +509,8 @@ def _probe_nonzero(func, s0, s1, t0, t1, pid, n=9, chunk_points=1 << 18):
         T = t0[sl][:, None, None] + (t1[sl] - t0[sl])[:, None, None] \
             * x[None, None, :]
         S, T = np.broadcast_arrays(S, T)
-        out[sl] = np.any(func(S, T, pid[sl][:, None, None]) != 0, axis=(1, 2))
+        out[sl] = np.max(np.abs(func(S, T, pid[sl][:, None, None])),
+                         axis=(1, 2))
     return out
 
 
@@ -506,13 +523,14 @@ def _adaptive_quad(func: Callable, panels: np.ndarray, pid: np.ndarray,
 
     Each level the sum over the four children of every active panel (fine)
     is compared with the panel's own value and with the panel integrated
-    with one more node per axis: e = max(|fine - coarse|, |fine - alt|).  Per owner the error budget is
-    max(rtol |integral|, atol measure) minus the errors already accepted:
-    if the active errors fit into it all are accepted, otherwise the panels
-    with the smallest errors are accepted up to half of the remaining budget
-    and the others are split.  A panel that is zero at all these nodes but
-    not on a probe grid reaching to its edges is split as well.  The
-    accepted value is the children's sum.
+    with one more node per axis: e = max(|fine - coarse|, |fine - alt|).
+    Per owner the error budget is max(rtol |integral|, atol measure) minus
+    the errors already accepted: if the active errors fit into it all are
+    accepted, otherwise the panels with the smallest errors are accepted up
+    to half of the remaining budget and the others are split.  For a panel
+    that is zero at all these nodes, e = (max |func| on a 9 x 9 probe grid
+    reaching to its edges) x (area), which catches slivers of support that
+    the nodes miss.  The accepted value is the children's sum.
     """
     panels = np.asarray(panels, dtype=float)
     pid = np.asarray(pid)
@@ -540,19 +558,19 @@ def _adaptive_quad(func: Callable, panels: np.ndarray, pid: np.ndarray,
         alt = _rect_quad(func, s0, s1, t0, t1, pid, order + 1)
         e = np.maximum(np.abs(fine - coarse), np.abs(fine - alt))
         # a panel that is zero at all nodes may still hold a sliver of the
-        # integrand's support (near a corner or an edge): probe it
+        # integrand's support (near a corner or an edge): probe it and bound
+        # the sliver by (max on the probe grid) x (panel area)
         zero = np.flatnonzero((coarse == 0) & (fine == 0) & (alt == 0))
-        suspect = np.zeros(e.shape, dtype=bool)
         if zero.size:
-            suspect[zero] = _probe_nonzero(func, s0[zero], s1[zero], t0[zero],
-                                           t1[zero], pid[zero])
+            e[zero] = _probe_max(func, s0[zero], s1[zero], t0[zero], t1[zero],
+                                 pid[zero]) * (s1 - s0)[zero] * (t1 - t0)[zero]
         estimate = total + np.bincount(owner, weights=fine, minlength=n_owner)
         target = np.maximum(rtol * np.abs(estimate), atol * owner_measure)
         budget = target - err
         esum = np.bincount(owner, weights=e, minlength=n_owner)
-        ok = (esum <= budget)[owner] & ~suspect
-        if not np.all(ok):
-            idx = np.flatnonzero(~ok & ~suspect)
+        ok = (esum <= budget)[owner]
+        idx = np.flatnonzero(~ok)
+        if idx.size:
             srt = idx[np.lexsort((e[idx], owner[idx]))]
             cut = np.flatnonzero(np.diff(owner[srt])) + 1
             for grp in np.split(srt, cut):
@@ -590,11 +608,14 @@ class _Pieces(NamedTuple):
     nt: np.ndarray
 
 
-def _build_pieces(te, pe, theta_i, circles, theta_breaks, width_fn):
+def _build_pieces(te, pe, theta_i, circles, theta_breaks, phi_breaks,
+                  width_fn):
     """Cut the bins te x pe (radians) into pieces whose edges follow the
-    theta breakpoints and the circles wi.v = kappa (where the integrand has
-    kinks or square-root singularities), so that after the smoothstep maps
-    every piece's integrand is smooth."""
+    theta breakpoints, the phi breakpoints and the circles wi.v = kappa
+    (where the integrand has jumps, kinks or square-root singularities, or
+    to grade the panels around a narrow lobe), so that after the smoothstep
+    maps every piece's integrand is smooth.  width_fn(a, b, p_lo, p_hi)
+    gives the initial panel width [rad] of a piece."""
     st, ct = math.sin(theta_i), math.cos(theta_i)
     circles = [k for k in circles if -1.0 < k < 1.0]
     theta_breaks = list(theta_breaks)
@@ -605,9 +626,10 @@ def _build_pieces(te, pe, theta_i, circles, theta_breaks, width_fn):
     npp = pe.size - 1
     for k in range(npp):
         p0, p1 = float(pe[k]), float(pe[k + 1])
+        pbr = sorted(p for p in phi_breaks if p0 + 1e-12 < p < p1 - 1e-12)
         col = []
-        for kap in circles:
-            for pb in {p0, p1, 0.0, math.pi}:
+        for kap in circles:   # where a circle crosses a phi = const edge
+            for pb in {p0, p1, 0.0, math.pi, *pbr}:
                 A, B = ct, st * math.cos(pb)
                 R, dl = math.hypot(A, B), math.atan2(B, A)
                 if abs(kap) <= R:
@@ -625,20 +647,21 @@ def _build_pieces(te, pe, theta_i, circles, theta_breaks, width_fn):
             br[-1] = b0
             for a, b in zip(br[:-1], br[1:]):
                 mid = 0.5 * (a + b)
-                act = []
+                bounds = [(p0, 0, p0), (p1, 0, p1)] + \
+                    [(p, 0, p) for p in pbr]
                 for kap in circles:
                     ph = float(_circle_phi(mid, kap, st, ct))
                     if p0 + 1e-12 < ph < p1 - 1e-12:
-                        act.append((ph, kap))
-                act.sort()
-                bounds = [(0, p0)] + [(1, kap) for _, kap in act] + [(0, p1)]
-                w = width_fn(a, b)
-                ns = max(1, int(math.ceil(1.5 * (b - a) / w)))
-                for (lk, lv), (hk, hv) in zip(bounds[:-1], bounds[1:]):
-                    th = np.array([a, mid, b])
+                        bounds.append((ph, 1, kap))
+                bounds.sort()
+                th = np.array([a, mid, b])
+                for (lm, lk, lv), (hm, hk, hv) in zip(bounds[:-1],
+                                                      bounds[1:]):
                     lo = lv if lk == 0 else _circle_phi(th, lv, st, ct)
                     hi = hv if hk == 0 else _circle_phi(th, hv, st, ct)
                     dphi = float(np.max(np.asarray(hi) - np.asarray(lo)))
+                    w = width_fn(a, b, lm, hm)
+                    ns = max(1, int(math.ceil(1.5 * (b - a) / w)))
                     nt = max(1, int(math.ceil(1.5 * dphi * math.sin(b) / w)))
                     rows.append((a, b, lk, lv, hk, hv, j * npp + k, ns, nt))
     r = np.array(rows, dtype=float)
@@ -647,11 +670,13 @@ def _build_pieces(te, pe, theta_i, circles, theta_breaks, width_fn):
                    r[:, 7].astype(int), r[:, 8].astype(int))
 
 
-def _integrate_bins(g, te, pe, theta_i, circles, theta_breaks, width_fn,
-                    owner_measure, *, order, rtol, atol, max_levels):
+def _integrate_bins(g, te, pe, theta_i, circles, theta_breaks, phi_breaks,
+                    width_fn, owner_measure, *, order, rtol, atol,
+                    max_levels):
     """Integrate g(theta, phi) dtheta dphi over each bin te x pe (radians).
     Returns (integral per bin (flat), error per bin)."""
-    P = _build_pieces(te, pe, theta_i, circles, theta_breaks, width_fn)
+    P = _build_pieces(te, pe, theta_i, circles, theta_breaks, phi_breaks,
+                      width_fn)
     st, ct = math.sin(theta_i), math.cos(theta_i)
     panels, pids = [], []
     for i in range(P.u0.size):
@@ -752,20 +777,37 @@ def _binned_one(theta_i_deg, n_i, n_t, alpha, distribution, theta_edges_deg,
     a = float(alpha)
     if panel_width is None:
         panel_width = 2.0 * _lobe_width(a, n_i, n_t, transmitted)
-    wdt = min(float(panel_width), math.radians(10.0))
+    w0 = min(float(panel_width), math.radians(10.0))
     circles, breaks = [], []
     cc = _critical_cos(n_i, n_t)
     if transmitted:
         s_t = n_i / n_t * math.sin(theta_i)
-        if s_t < 1.0:
-            breaks.append(math.asin(s_t))          # refracted direction
+        theta_c = math.asin(s_t) if s_t < 1.0 else math.pi / 2
         z_h0 = n_i / n_t * math.cos(theta_i)       # h_t,z = 0 line (GGX jump)
         if z_h0 < 1.0:
             breaks.append(math.acos(z_h0))
     else:
-        breaks.append(theta_i)                     # specular direction
+        theta_c = theta_i                          # specular direction
         if cc is not None:
             circles.append(2.0 * cc * cc - 1.0)    # TIR edge, wi.wo = cos 2b_c
+    # panels graded away from the lobe centre (theta_c, phi = 0)
+    breaks.append(theta_c)
+    step = w0
+    while step < math.pi / 2:
+        breaks += [theta_c - step, theta_c + step]
+        step *= 2.0
+    breaks = [t for t in breaks if 0.0 < t < math.pi / 2]
+    sc = max(math.sin(theta_c), w0)
+    phi_breaks, step = [], w0 / sc
+    while step < math.pi:
+        phi_breaks.append(step)
+        step *= 2.0
+
+    def width(lo, hi, p_lo, p_hi):
+        dth = max(0.0, lo - theta_c, theta_c - hi)
+        dist = math.hypot(dth, p_lo * math.sin(hi))
+        return min(max(w0, 0.5 * dist), math.radians(10.0))
+
     half_psa = 0.5 * projected_solid_angle(theta_edges_deg,
                                            phi_edges_deg).ravel()
 
@@ -782,7 +824,7 @@ def _binned_one(theta_i_deg, n_i, n_t, alpha, distribution, theta_edges_deg,
         return f * c * s
 
     tot, err = _integrate_bins(g, te, pe, theta_i, circles, breaks,
-                               lambda lo, hi: wdt, half_psa, order=order,
+                               phi_breaks, width, half_psa, order=order,
                                rtol=rtol, atol=atol, max_levels=max_levels)
     shape = (te.size - 1, pe.size - 1)
     return ((tot / half_psa).reshape(shape), (2.0 * tot).reshape(shape),
@@ -880,21 +922,26 @@ def _refract(wi, h, n_i, n_t):
 def hemispherical_totals(theta_i_deg: float, n_i: float, n_t: float,
                          alpha: float, distribution: str, *,
                          g2: str = "separable", beckmann_g1: str = "exact",
-                         method: str = "half_vector", order: int = 6,
-                         rtol: float = 1e-8, atol: float = 1e-14,
+                         method: str = "exit", order: int = 6,
+                         rtol: float | None = None, atol: float = 1e-11,
                          max_levels: int = 16) -> SingleScatteringTotals:
     """Single-scattering albedo split for a collimated beam at
     ``theta_i_deg`` from the n_i side: R_ss, T_ss, 1 - R_ss - T_ss.
 
-    ``method="half_vector"`` (default): integral over microfacet normals m
-    of {F, 1 - F}(wi.m) G2(wi, wo, m) D(m) (wi.m) / wi_z, wo being the
-    reflection / refraction of wi by m (no exit-space Jacobian involved);
-    ``method="exit"``: integral of f |wo_z| over exit directions (one
-    hemisphere-sized bin of :func:`binned_scattering`).
+    ``method="exit"`` (default): integral of f |wo_z| over exit
+    directions (one hemisphere-sized bin of :func:`binned_scattering`),
+    rtol default 1e-8; ``method="half_vector"``: integral over microfacet
+    normals m of {F, 1 - F}(wi.m) G2(wi, wo, m) D(m) (wi.m) / wi_z, wo being
+    the reflection / refraction of wi by m (no exit-space Jacobian
+    involved; an independent check, and cheaper for alpha < 0.01), rtol
+    default 1e-7.  ``atol`` (1e-11) is an absolute floor on each of R_ss
+    and T_ss.  The two methods agree to ~1e-8 absolute.
     """
     _check_indices(n_i, n_t)
     d = _distribution(distribution)
     a = float(alpha)
+    if rtol is None:
+        rtol = 1e-8 if method == "exit" else 1e-7
     if method == "exit":
         res = binned_scattering(theta_i_deg, n_i, n_t, a, d, [0.0, 90.0],
                                 [0.0, 180.0], g2=g2, beckmann_g1=beckmann_g1,
@@ -923,7 +970,7 @@ def hemispherical_totals(theta_i_deg: float, n_i: float, n_t: float,
     te = np.array([0.0, math.pi / 2])
     pe = np.array([0.0, math.pi])
 
-    def width(lo, hi):
+    def width(lo, hi, p_lo, p_hi):
         return max(a / 2.0, lo / 2.0)
 
     def make(which):
@@ -947,7 +994,7 @@ def hemispherical_totals(theta_i_deg: float, n_i: float, n_t: float,
     out = []
     for which in ("R", "T"):
         tot, err = _integrate_bins(make(which), te, pe, theta_i, circles,
-                                   breaks, width, np.ones(1), order=order,
+                                   breaks, [], width, np.ones(1), order=order,
                                    rtol=rtol, atol=atol,
                                    max_levels=max_levels)
         out.append((float(tot[0]), float(err[0])))
