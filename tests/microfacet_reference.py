@@ -923,7 +923,8 @@ def hemispherical_totals(theta_i_deg: float, n_i: float, n_t: float,
                          alpha: float, distribution: str, *,
                          g2: str = "separable", beckmann_g1: str = "exact",
                          method: str = "exit", order: int = 6,
-                         rtol: float | None = None, atol: float = 1e-11,
+                         rtol: float | None = None,
+                         atol: float | None = None,
                          max_levels: int = 16) -> SingleScatteringTotals:
     """Single-scattering albedo split for a collimated beam at
     ``theta_i_deg`` from the n_i side: R_ss, T_ss, 1 - R_ss - T_ss.
@@ -934,14 +935,17 @@ def hemispherical_totals(theta_i_deg: float, n_i: float, n_t: float,
     normals m of {F, 1 - F}(wi.m) G2(wi, wo, m) D(m) (wi.m) / wi_z, wo being
     the reflection / refraction of wi by m (no exit-space Jacobian
     involved; an independent check, and cheaper for alpha < 0.01), rtol
-    default 1e-7.  ``atol`` (1e-11) is an absolute floor on each of R_ss
-    and T_ss.  The two methods agree to ~1e-8 absolute.
+    default 1e-7.  ``atol`` is an absolute floor on the tolerance of each
+    of R_ss and T_ss (default 1e-11 for "exit", 1e-9 for "half_vector").
+    The two methods agree to ~1e-8 absolute.
     """
     _check_indices(n_i, n_t)
     d = _distribution(distribution)
     a = float(alpha)
     if rtol is None:
         rtol = 1e-8 if method == "exit" else 1e-7
+    if atol is None:
+        atol = 1e-11 if method == "exit" else 1e-9
     if method == "exit":
         res = binned_scattering(theta_i_deg, n_i, n_t, a, d, [0.0, 90.0],
                                 [0.0, 180.0], g2=g2, beckmann_g1=beckmann_g1,
