@@ -5,6 +5,16 @@ import jax as _jax
 # vsjax computes in float64 unless asked for float32 (see README, Conventions)
 _jax.config.update("jax_enable_x64", True)
 
+from ._dataset import (
+    DataError as DataError,
+    ValidationReport as ValidationReport,
+    host_index as host_index,
+    make_dataset as make_dataset,
+    read_dataset as read_dataset,
+    validate as validate,
+    write_csv as write_csv,
+    write_netcdf as write_netcdf,
+)
 from ._estimate import Estimate as Estimate, forward as forward, forward_batch as forward_batch, integrals as integrals
 from ._instrument import (
     Goniometer as Goniometer,

@@ -27,7 +27,7 @@ from jax import Array, lax
 from ._interface import Smooth
 from ._phase import AbstractPhase, GeneralizedHG, HenyeyGreenstein, Isotropic
 from ._slab import check_count, check_range
-from ._walk import BACK, FRONT, INSIDE, LOST, AngularGrid, Walk, WalkTally, walk
+from ._walk import BACK, FRONT, INSIDE, LOST, MEASURED_BACK, MEASURED_FRONT, AngularGrid, Walk, WalkTally, walk
 
 SCALARS = ("R", "T", "R_specular", "T_direct", "A", "residual")
 
@@ -94,10 +94,13 @@ def integrals(tally: WalkTally, kappa: Array) -> dict:
     w = tally.weight
     left = survival(1 - kappa, m)
     out = {}
-    for name, row in (("R", FRONT), ("T", BACK), ("residual", INSIDE), ("lost", LOST)):
+    rows = [("R", FRONT), ("T", BACK), ("residual", INSIDE), ("lost", LOST)]
+    if counts.shape[0] > MEASURED_BACK:  # diffuse light into the measured bins only
+        rows += [("R_measured", MEASURED_FRONT), ("T_measured", MEASURED_BACK)]
+    for name, row in rows:
         mean, err = _mean_and_stderr(counts[row], left, n_photons)
         out[name], out[f"{name}_stderr"] = w * mean, w * err
-    mean, err = _mean_and_stderr(jnp.sum(counts, axis=0), 1 - left, n_photons)
+    mean, err = _mean_and_stderr(jnp.sum(counts[:MEASURED_FRONT], axis=0), 1 - left, n_photons)
     out["A"], out["A_stderr"] = w * mean, w * err
     out["R"] = out["R"] + tally.R_specular
     out["T"] = out["T"] + tally.T_direct

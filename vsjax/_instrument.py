@@ -186,6 +186,27 @@ class Goniometer:
         """A goniometer on the bins of an existing `AngularGrid`."""
         return cls(theta_edges=tuple(grid.theta_edges), phi_edges=tuple(grid.phi_edges), **fields)
 
+    @classmethod
+    def from_points(cls, theta_deg, phi_deg, **fields) -> Goniometer:
+        """A goniometer whose bins are centred on measured points: edges halfway
+        between neighbouring angles, the outer edges at 0 and 90 (theta), 0 and
+        180 (phi).  A measured value is then read as its bin's average."""
+        edges = []
+        for name, x, top in (("theta_deg", theta_deg, 90.0), ("phi_deg", phi_deg, 180.0)):
+            x = np.asarray(x, dtype=float).ravel()
+            if x.size < 1 or np.any(np.diff(x) <= 0) or x[0] < 0 or x[-1] > top:
+                raise ValueError(f"{name}: the measured angles must increase strictly within [0, {top:g}]")
+            mid = 0.5 * (x[1:] + x[:-1])
+            edges.append(tuple([0.0, *mid.tolist(), top]))
+        return cls(theta_edges=edges[0], phi_edges=edges[1], **fields)
+
+    def delta_bin(self, incidence_deg: float) -> tuple[int, int]:
+        """Index (theta, phi) of the bin that holds the specular direction and the
+        undeviated beam (theta = incidence, phi = 0), binned as the walk bins exits."""
+        t = np.asarray(self.theta_edges)
+        inc = _check_incidence(incidence_deg)
+        return min(max(int(np.searchsorted(t, inc, side="right")) - 1, 0), len(t) - 2), 0
+
     @property
     def shape(self) -> tuple[int, int]:
         """(n_theta, n_phi)."""
@@ -308,8 +329,7 @@ class Goniometer:
         t, p = np.asarray(self.theta_edges), np.asarray(self.phi_edges)
         if not (t[0] <= inc <= t[-1] and p[0] == 0.0):
             return False
-        it = min(max(int(np.searchsorted(t, inc, side="right")) - 1, 0), len(t) - 2)
-        if not _mask(self, quantity, inc, bool(exact_cone))[it, 0]:
+        if not _mask(self, quantity, inc, bool(exact_cone))[self.delta_bin(inc)]:
             return False
         return not (quantity == "BRDF" and self.specular_cone_deg > 0)
 

@@ -73,10 +73,14 @@ from . import _rng
 from ._interface import AbstractFace, Rough, Smooth, cos_snell, facet_scatter, fresnel_r
 from ._fastmath import cos_2pi, sin_2pi
 from ._phase import AbstractPhase
+from ._relief import GGX, Beckmann
 
 # endings of a photon, the first index of `WalkTally.counts`; LOST: dropped by
 # a single-scattering rough face (`Rough(single_scattering=True)`)
 FRONT, BACK, INSIDE, LOST = 0, 1, 2, 3
+# with a `measured` mask: the exits through the front (back) face into bins the
+# instrument measures, counted again by interaction count (rows 4 and 5)
+MEASURED_FRONT, MEASURED_BACK = 4, 5
 
 
 # |nu| above this counts as along the normal when rotating a direction: the
@@ -164,7 +168,7 @@ Walk.__init__.__doc__ = """**Arguments:**
 class WalkTally(eqx.Module):
     """What a walk returns (counts are exact integers; sums are per unit weight)."""
 
-    counts: Array  # int32 (4, n_steps + 2): photons by ending and interaction count
+    counts: Array  # int32 (4 or 6, n_steps + 2): photons by ending and interaction count
     angular: Array | None  # (2, n_theta, n_phi): sum over exits of (1-kappa)^m
     angular_sq: Array | None  # the same for (1-kappa)^(2m)
     photons: Array  # int32: the number of photons followed
@@ -252,13 +256,18 @@ class _Lanes(eqx.Module):
 
 def walk(
     config: Walk, tau: Array, n: Array, nu_in: Array, phase: AbstractPhase, key: Array, kappa: Array,
-    photons: Array | None = None,
+    photons: Array | None = None, measured: Array | None = None,
 ) -> WalkTally:
     """Follow the photons; see the module docstring. Jit with eqx.filter_jit.
 
     ``photons`` (a traced integer, at most ``config.n_photons``) follows fewer
     photons without recompiling, so each case of a batch can have its own count;
     photon ``i`` has the same walk whatever the count.
+
+    ``measured`` (bool (2, n_theta, n_phi) on ``config.grid``: front, back) marks
+    the exit bins an instrument sees; the exits into them are counted again by
+    interaction count (rows `MEASURED_FRONT`, `MEASURED_BACK` of the counts), so
+    what the instrument would integrate is known for every kappa from one walk.
     """
     dtype = config.dtype
     tau, n, nu_in, kappa = (jnp.asarray(x, dtype) for x in (tau, n, nu_in, kappa))
@@ -383,7 +392,12 @@ def walk(
             vx, vy = -jnp.sqrt(jnp.maximum(1 - nu * nu, 0)), jnp.zeros_like(nu)
         args = (vx, vy, nu, n_i, n_t, u1, u2, u3, u4)
         front, back = config.front, config.back
-        if type(front) is type(back) and (isinstance(front, Smooth) or type(front.relief) is type(back.relief)):
+        # one bounce with per-lane alpha only for the stretchable reliefs, whose
+        # alpha is all they are; other reliefs (tables) bounce on both faces
+        if type(front) is type(back) and (
+            isinstance(front, Smooth)
+            or (type(front.relief) is type(back.relief) and type(front.relief) in (Beckmann, GGX))
+        ):
             if isinstance(front, Rough):  # one relief type: one bounce, per-lane roughness
                 alpha = jnp.where(at_back, back.relief.alpha, front.relief.alpha).astype(dtype)
                 front = eqx.tree_at(lambda f: f.relief.alpha, front, alpha)
@@ -500,6 +514,9 @@ def walk(
             face = jnp.where(lanes.code == BACK, 1, 0)
             ang = ang.at[face, it, ip].add(w)
             ang_sq = ang_sq.at[face, it, ip].add(w * w)
+            if measured is not None:
+                seen = left & inside_grid & measured[face, it, ip]
+                counts = counts.at[MEASURED_FRONT + face, lanes.m].add(seen.astype(jnp.int32))
         lanes = eqx.tree_at(lambda s: s.done, lanes, jnp.zeros_like(lanes.done))
         return lanes, (counts, ang, ang_sq, steps)
 
@@ -532,7 +549,10 @@ def walk(
         ang_sq = jnp.zeros((2, n_theta, n_phi), dtype)
     else:
         ang = ang_sq = jnp.zeros((), dtype)
-    tallies = (jnp.zeros((4, K + 2), jnp.int32), ang, ang_sq, jnp.zeros((), dtype))
+    if measured is not None and grid is None:
+        raise ValueError("measured: needs an angular grid (config.grid)")
+    rows = 4 if measured is None else 6
+    tallies = (jnp.zeros((rows, K + 2), jnp.int32), ang, ang_sq, jnp.zeros((), dtype))
     lanes = new_lanes(widths[0])
     next_photon = jnp.zeros((), jnp.int32)
     for i, size in enumerate(widths[:-1]):
