@@ -12,6 +12,8 @@ import math
 import sys
 import time
 
+import numpy as np
+
 from ._presets import PRESETS
 
 EXIT_USAGE = 2
@@ -59,9 +61,14 @@ def _surface(spec: str, field: str):
         if not (0 < alpha <= 2):
             raise UsageError(f"{field} = {spec!r}: roughness {alpha:g} is outside the allowed range (0, 2]")
         return Rough(Beckmann(alpha) if kind == "beckmann" else GGX(alpha))
-    if kind == "table":
-        raise UsageError(f"{field} = {spec!r}: tabulated reliefs are not implemented yet; allowed: smooth, beckmann:ALPHA, ggx:ALPHA")
-    raise UsageError(f"{field} = {spec!r} is not a surface; allowed: smooth, beckmann:ALPHA, ggx:ALPHA")
+    if kind == "table" and arg:
+        from ._relief import Tabulated
+
+        try:
+            return Rough(Tabulated.from_file(spec.strip()[len("table:"):]))
+        except (OSError, ValueError) as err:
+            raise UsageError(f"{field} = {spec!r}: {err}") from None
+    raise UsageError(f"{field} = {spec!r} is not a surface; allowed: smooth, beckmann:ALPHA, ggx:ALPHA, table:FILE")
 
 
 def _settings(case: dict, preset: str) -> dict:
@@ -161,6 +168,211 @@ def _forward(args) -> int:
     return 0
 
 
+def _load(path: str, n=None):
+    """A dataset, every problem turned into a usage error (exit 2)."""
+    from ._dataset import read_dataset
+
+    try:
+        return read_dataset(path, n=n)
+    except (OSError, ValueError) as err:
+        raise UsageError(f"{path}: {err}") from None
+
+
+def _validate(args) -> int:
+    from ._dataset import validate
+
+    try:
+        report = validate(args.data) if args.n is None else validate(_load(args.data, args.n))
+    except OSError as err:
+        raise UsageError(f"{args.data}: {err}") from None
+    if args.json:
+        print(json.dumps(report.to_dict()))
+    else:
+        print(report.format())
+    if not report.ok:
+        if not args.json:
+            print(f"vsjax: error: {args.data}: {len(report.errors)} problem(s), see above", file=sys.stderr)
+        return EXIT_USAGE
+    return 0
+
+
+def _wavelength_list(text: str, field: str) -> list[float]:
+    """`430:700:10` (inclusive) or `450,560,650`."""
+    try:
+        if ":" in text:
+            lo, hi, step = (float(x) for x in text.split(":"))
+            if step <= 0 or hi < lo:
+                raise ValueError
+            return [float(x) for x in np.round(np.arange(lo, hi + step / 2, step), 9)]
+        return [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise UsageError(f"{field} = {text!r}: give LOW:HIGH:STEP (nm, step > 0) or a comma-separated list") from None
+
+
+def _synth(args) -> int:
+    from ._synth import Noise, PAPER_PLATES, pmma_like_truth, synthesize
+    from ._dataset import write_csv, write_netcdf
+
+    truth = pmma_like_truth()
+    for name in ("mu", "kappa", "g", "gamma"):
+        if getattr(args, name) is not None:
+            truth[name] = getattr(args, name)
+    wl = _wavelength_list(args.wavelengths, "wavelengths")
+    plates = PAPER_PLATES
+    if args.plates:
+        try:
+            plates = {f"h{float(x):g}": float(x) for x in args.plates.split(",")}
+        except ValueError:
+            raise UsageError(f"plates = {args.plates!r}: give thicknesses in mm, comma-separated") from None
+    p = PRESETS[args.preset]
+    try:
+        noise = Noise(rel=args.noise, scale_max=args.scale_max, smoothing=args.smoothing, seed=args.noise_seed)
+        ds = synthesize(
+            truth, wl, plates, n=args.n, front=_surface(args.front, "front"), back=_surface(args.back, "back"),
+            noise=noise, photons=args.photons or p.photons, steps=args.steps or p.steps, seed=args.seed,
+            precision=args.precision, progress=lambda m: print(f"synth: {m}", file=sys.stderr),
+        )
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    (write_csv if args.out.endswith(".csv") else write_netcdf)(ds, args.out)
+    summary = dict(out=args.out, wavelengths=len(wl), plates=plates, noise=noise.__dict__)
+    print(json.dumps(summary) if args.json else f"wrote {args.out}")
+    return 0
+
+
+def _fit_settings(args):
+    import dataclasses
+
+    from ._fit import FIT_PRESETS
+
+    s = FIT_PRESETS[args.preset]
+    changes = {k: getattr(args, k) for k in ("photons", "steps", "seed", "method", "precision") if getattr(args, k, None) is not None}
+    try:
+        return dataclasses.replace(s, **changes)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+
+
+def _fit_json(res) -> dict:
+    out = []
+    for i, w in enumerate(res["wavelength_nm"].values):
+        if not bool(res["done"].values[i]):
+            continue
+        entry = {"wavelength_nm": float(w)}
+        for k in ("mu", "kappa", "g", "gamma", "mean_cosine", "phi", "wall_s"):
+            entry[k] = float(res[k].values[i])
+        entry["evaluations"] = int(res["evaluations"].values[i])
+        for k in ("mu", "kappa", "g", "mean_cosine"):
+            entry[f"{k}_sigma"] = float(res[f"sigma_{k}"].values[i])
+            entry[f"{k}_sigma_mc"] = float(res[f"sigma_{k}_mc"].values[i])
+        entry["status"] = str(res["status"].values[i])
+        entry["choice"] = str(res["choice"].values[i])
+        gi = res["gamma_interval"].values[i]
+        if np.all(np.isfinite(gi)):
+            entry["gamma_interval"] = [float(gi[0]), float(gi[1])]
+        out.append(entry)
+    doc = {"wavelengths": out, "settings": json.loads(res.attrs["settings"])}
+    if "gamma_search" in res.attrs:
+        doc["gamma_search"] = json.loads(res.attrs["gamma_search"])
+    return doc
+
+
+def _run_fit(ds, args, out):
+    from ._sweep import GAMMA_GRID, fit_dataset
+
+    try:
+        from tqdm import tqdm
+    except ImportError:  # a plain counter on stderr
+        tqdm = None
+    wl = _wavelength_list(args.wavelengths, "wavelengths") if args.wavelengths else None
+    total = len(wl) if wl else int(ds.sizes["wavelength_nm"])
+    bar = tqdm(total=total, file=sys.stderr, unit="wl", desc="fit") if tqdm else None
+    log = (lambda m: bar.write(m, file=sys.stderr)) if bar else (lambda m: print(m, file=sys.stderr))
+    try:
+        res = fit_dataset(
+            ds, gamma=args.gamma, gamma_grid=_gamma_grid(args) if args.gamma is None else GAMMA_GRID,
+            per_wavelength_gamma=args.per_wavelength_gamma, settings=_fit_settings(args), wavelengths=wl,
+            source=args.source, n=args.n, front=_surface(args.front, "front"), back=_surface(args.back, "back"),
+            out=out, progress=log, on_wavelength=(lambda k, w: bar.update(k - bar.n)) if bar else None,
+        )
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    finally:
+        if bar:
+            bar.close()
+    return res
+
+
+def _gamma_grid(args):
+    try:
+        grid = tuple(float(x) for x in args.gamma_grid.split(","))
+    except ValueError:
+        raise UsageError(f"gamma-grid = {args.gamma_grid!r}: give comma-separated values > 0") from None
+    if len(grid) < 3 or min(grid) <= 0 or list(grid) != sorted(set(grid)):
+        raise UsageError(f"gamma-grid = {args.gamma_grid!r}: need at least 3 increasing values > 0")
+    return grid
+
+
+def _print_fit(res):
+    print(f"{'nm':>6} {'mu mm':>9} {'kappa':>10} {'g':>7} {'Gamma':>6} {'<cos>':>7} {'Phi':>9}  status")
+    for i, w in enumerate(res["wavelength_nm"].values):
+        if bool(res["done"].values[i]):
+            r = {k: float(res[k].values[i]) for k in ("mu", "kappa", "g", "gamma", "mean_cosine", "phi")}
+            print(f"{w:6g} {r['mu']:9.5f} {r['kappa']:10.3e} {r['g']:7.4f} {r['gamma']:6.3f} {r['mean_cosine']:7.4f} "
+                  f"{r['phi']:9.2e}  {res['status'].values[i]}")
+
+
+def _fit(args) -> int:
+    ds = _load(args.data, args.n)
+    res = _run_fit(ds, args, args.out)
+    print(json.dumps(_fit_json(res)) if args.json else "", end="\n" if args.json else "")
+    if not args.json:
+        _print_fit(res)
+    return 0
+
+
+def _demo(args) -> int:
+    import os
+
+    from .data import default_dataset_path
+
+    os.makedirs(args.out, exist_ok=True)
+    ds = _load(default_dataset_path())
+    res = _run_fit(ds, args, os.path.join(args.out, "fit.nc"))
+    from .plot import plot_fit_spectra
+
+    fig = plot_fit_spectra(res, ds)
+    fig.savefig(os.path.join(args.out, "spectra.png"), dpi=120)
+    doc = _fit_json(res)
+    doc["out"] = args.out
+    if args.json:
+        print(json.dumps(doc))
+    else:
+        _print_fit(res)
+        print(f"results and figures in {args.out}")
+    return 0
+
+
+def _add_fit_options(p, preset_default: str):
+    from ._fit import FIT_PRESETS, METHODS
+
+    p.add_argument("--gamma", type=float, help="fix Gamma (> 0); without it Gamma is searched as in the paper")
+    p.add_argument("--gamma-grid", default="1.5,2,2.5,3,3.5", help="Gamma values of the search (comma-separated, >= 3)")
+    p.add_argument("--per-wavelength-gamma", action="store_true", help="search Gamma at every wavelength")
+    p.add_argument("--n", type=float, help="host index (>= 1); default: from the dataset")
+    p.add_argument("--wavelengths", help="subset: LOW:HIGH:STEP or a comma-separated list (nm)")
+    p.add_argument("--source", choices=("auto", "sphere", "goniometer"), default="auto", help="where R_E, T_E come from")
+    p.add_argument("--front", default="smooth", help="front face of every plate: smooth, beckmann:A, ggx:A, table:FILE")
+    p.add_argument("--back", default="smooth", help="back face of every plate")
+    p.add_argument("--preset", choices=sorted(FIT_PRESETS), default=preset_default, help="speed/accuracy (see README)")
+    p.add_argument("--method", choices=METHODS, help="profile (kappa profiled, 2-D Nelder-Mead) or nelder-mead (the paper's 3-D)")
+    p.add_argument("--photons", type=int, help="photons per configuration at the end of a search")
+    p.add_argument("--steps", type=int, help="most steps per photon")
+    p.add_argument("--seed", type=int, help="random seed (common random numbers)")
+    p.add_argument("--precision", choices=("float32", "float64"))
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="vsjax", description="Volume-scattering parameters of translucent plates (Monte Carlo, JAX).")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -171,6 +383,44 @@ def build_parser() -> argparse.ArgumentParser:
     fwd.add_argument("--cases", metavar="FILE.csv", help="evaluate many cases: one column per option, one row per case")
     fwd.add_argument("--json", action="store_true", help="print one JSON object (a list with --cases) on stdout")
     fwd.set_defaults(func=_forward)
+
+    val = sub.add_parser("validate", help="load and check a dataset (CSV or netCDF)")
+    val.add_argument("data", help="dataset file (.csv or .nc)")
+    val.add_argument("--n", type=float, help="host index, for a CSV without an n column")
+    val.add_argument("--json", action="store_true", help="print the report as one JSON object")
+    val.set_defaults(func=_validate)
+
+    syn = sub.add_parser("synth", help="a virtual measurement of given parameters into a dataset file")
+    syn.add_argument("--out", required=True, help="dataset file to write (.nc or .csv)")
+    for name, text in (("mu", "mm"), ("kappa", ""), ("g", ""), ("gamma", "")):
+        syn.add_argument(f"--{name}", type=float, help=f"constant {name} {text}(default: the bundled material's spectrum)")
+    syn.add_argument("--wavelengths", default="430:700:10", help="LOW:HIGH:STEP or a list, nm")
+    syn.add_argument("--plates", help="thicknesses in mm, comma-separated (default 1.55,1.98,3.15)")
+    syn.add_argument("--n", type=float, default=1.495, help="host index (>= 1)")
+    syn.add_argument("--front", default="smooth", help="front face: smooth, beckmann:A, ggx:A, table:FILE")
+    syn.add_argument("--back", default="smooth", help="back face")
+    syn.add_argument("--noise", type=float, default=0.0, help="relative noise of every value (>= 0)")
+    syn.add_argument("--scale-max", type=float, default=0.0, help="per-distribution scale factor in [1-s, 1+s], s in [0, 0.5)")
+    syn.add_argument("--smoothing", type=int, default=1, help="noise moving-average width in theta points (>= 1)")
+    syn.add_argument("--noise-seed", type=int, default=0, help="seed of the noise")
+    syn.add_argument("--preset", choices=sorted(PRESETS), default="quick")
+    syn.add_argument("--photons", type=int)
+    syn.add_argument("--steps", type=int)
+    syn.add_argument("--seed", type=int, default=0)
+    syn.add_argument("--precision", choices=("float32", "float64"), default="float32")
+    syn.add_argument("--json", action="store_true")
+    syn.set_defaults(func=_synth)
+
+    fit = sub.add_parser("fit", help="point fit per wavelength (resumable)")
+    fit.add_argument("data", help="dataset file (.csv or .nc)")
+    fit.add_argument("--out", help="result file (netCDF); an existing one is resumed")
+    _add_fit_options(fit, "standard")
+    fit.set_defaults(func=_fit)
+
+    demo = sub.add_parser("demo", help="the main job on the bundled virtual PMMA dataset")
+    demo.add_argument("--out", default="vsjax-demo", help="folder for the result file and figures")
+    _add_fit_options(demo, "quick")
+    demo.set_defaults(func=_demo)
     return parser
 
 
@@ -181,6 +431,9 @@ def main(argv=None) -> int:
     except UsageError as err:
         print(f"vsjax: error: {err}", file=sys.stderr)
         return EXIT_USAGE
+    except BrokenPipeError:  # e.g. `vsjax validate DATA | head`
+        sys.stderr.close()
+        return 0
 
 
 if __name__ == "__main__":

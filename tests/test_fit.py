@@ -1,0 +1,152 @@
+"""The inverse procedure: the optimiser wrapper, the kappa profile, the Gamma
+interval, round trips, resumption.
+
+Tolerances: a fit to Monte Carlo data is limited by the MC noise of the model
+and of the data; `_fit.linearized_uncertainty` turns the standard errors into
+parameter standard deviations (`*_mc`), and the round trips allow 3 of them
+(with the data's MC noise added in quadrature).  Plates are thin (h/mu 2-5) to
+keep walks short for CI.
+"""
+
+import math
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import vsjax
+from vsjax._fit import FitSettings, fit_wavelength, nelder_mead
+from vsjax._objective import build_scene, phi_at_kappa, profile_kappa, scene_tally
+from vsjax._sweep import _interval_from_parabola, fit_dataset
+from vsjax._synth import Noise, synthesize
+from vsjax._instrument import Goniometer
+
+PLATES = {"a": 0.2, "b": 0.3, "c": 0.5}
+TRUTH = dict(mu=0.1, kappa=0.01, g=0.7, gamma=1.5)
+SMALL = FitSettings(photons=2000, photons_start=500, steps=400, restarts=0, rtol=3e-3)
+DATA_PHOTONS = 20_000
+
+
+# --- the optimiser on functions with known minima --------------------------------
+
+_CENTRE = jnp.asarray([0.3, -1.2, 2.0])
+_HESSIAN = jnp.asarray([[4.0, 1.5, 0.0], [1.5, 2.0, 0.7], [0.0, 0.7, 1.0]])
+
+
+def _quadratic(theta, args):
+    d = theta - _CENTRE
+    return d @ _HESSIAN @ d, jnp.zeros(())
+
+
+def _rosenbrock(theta, args):
+    x, y = theta[0], theta[1]
+    return (1 - x) ** 2 + 100 * (y - x * x) ** 2, jnp.zeros(())
+
+
+def test_nelder_mead_finds_the_minimum_of_a_coupled_quadratic():
+    # guards the optimistix 0.1.0 defect: a one-array y0 gets a degenerate simplex
+    theta, f, evaluations, ok = nelder_mead(_quadratic, None, np.zeros(3), 0.5, 1e-8, max_steps=2000)
+    assert ok
+    np.testing.assert_allclose(theta, np.asarray(_CENTRE), atol=1e-5)
+    assert f < 1e-9 and evaluations > 4
+
+
+def test_nelder_mead_finds_the_rosenbrock_minimum():
+    theta, f, _, ok = nelder_mead(_rosenbrock, None, np.array([-1.2, 1.0]), 0.2, 1e-10, max_steps=4000)
+    assert ok
+    np.testing.assert_allclose(theta, [1.0, 1.0], atol=1e-4)
+
+
+# --- a tiny dataset ---------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def sphere_data():
+    """R, T and a coarse BRDF/BTDF of three thin plates, three wavelengths, seed 1."""
+    truth = dict(TRUTH, mu=lambda w: 0.1 * (w / 560.0))
+    gon = Goniometer.from_points(np.arange(5.0, 90, 10.0), np.arange(30.0, 180, 60.0), incidence_deg=(0.0, 10.0, 20.0, 30.0, 45.0))
+    return synthesize(
+        truth, [540.0, 560.0, 580.0], PLATES, goniometer=gon, brdf_incidences=(10.0, 20.0, 30.0, 45.0), btdf_incidences=(0.0, 10.0),
+        photons=DATA_PHOTONS, steps=400, seed=1, precision="float32",
+    )
+
+
+def test_profile_kappa_is_the_minimum_over_kappa(sphere_data):
+    scene = build_scene(sphere_data, 560.0, photons=2000, steps=400, gamma_fixed_hg=True)
+    tally = scene_tally(scene, jnp.asarray(0.1), jnp.asarray(0.7), jnp.asarray(1.5), jnp.asarray(2000, jnp.int32))
+    kappa, f = profile_kappa(scene, tally)
+    grid = np.geomspace(1e-6, 0.9, 4001)
+    brute = np.asarray([float(phi_at_kappa(scene, tally, k)) for k in grid[::40]])
+    assert float(f) <= brute.min() + 1e-12
+    k_best = grid[::40][np.argmin(brute)]
+    assert abs(math.log(float(kappa) / k_best)) < 0.2
+
+
+def test_gamma_interval_from_a_parabola():
+    grid = (1.5, 2.0, 2.5, 3.0, 3.5)
+    a = 40.0
+    chi2 = [a * (g - 2.3) ** 2 + 30 for g in grid]
+    best, (lo, hi), determined, _ = _interval_from_parabola(grid, chi2)
+    assert determined
+    assert best == pytest.approx(2.3, abs=1e-9)
+    assert (lo, hi) == pytest.approx((2.3 - a**-0.5, 2.3 + a**-0.5), abs=1e-9)
+    # flat: the data do not pin Gamma, and the interval is the whole grid
+    best, (lo, hi), determined, note = _interval_from_parabola(grid, [30.0 + 1e-3 * g for g in grid])
+    assert not determined and (lo, hi) == (1.5, 3.5) and "mean cosine" in note
+
+
+def test_round_trip_within_the_mc_uncertainty(sphere_data):
+    """Gamma fixed at the truth: the fit lands within 3 linearized MC standard
+    deviations (model and data noise together) of the generating values."""
+    settings = FitSettings(photons=8000, photons_start=2000, steps=400, restarts=1, rtol=2e-3)
+    scene = build_scene(sphere_data, 560.0, photons=settings.photons, steps=400, gamma_fixed_hg=True)
+    assert scene.measured is None  # integral values: the sphere source
+    fit = fit_wavelength(scene, 1.5, None, settings)
+    data_to_model = math.sqrt(1 + settings.photons / DATA_PHOTONS)
+    for name in ("mu", "kappa", "g"):
+        sigma = fit.uncertainty[f"{name}_mc"] * data_to_model
+        assert abs(getattr(fit, name) - TRUTH[name]) < 3 * sigma, (name, getattr(fit, name), sigma)
+    # the reported uncertainty with the declared 7 percent accuracy is larger
+    assert fit.uncertainty["mu"] > fit.uncertainty["mu_mc"]
+    assert fit.status == "converged" and np.isfinite(fit.phi)
+
+
+def test_resume_skips_finished_wavelengths_and_ends_identically(sphere_data, tmp_path):
+    kw = dict(gamma=1.5, settings=SMALL, central_starts=1, wavelengths=[560.0, 580.0])
+    full = fit_dataset(sphere_data, out=str(tmp_path / "full.nc"), **kw)
+    out = str(tmp_path / "part.nc")
+
+    def stop_after_first(k, nm):
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        fit_dataset(sphere_data, out=out, on_wavelength=stop_after_first, **kw)
+    part = vsjax._sweep._load_done(out, full.attrs["settings_hash"], None)[0]
+    assert len(part) == 1
+    log = []
+    resumed = fit_dataset(sphere_data, out=out, progress=log.append, **kw)
+    assert any("resuming: 1 of 2" in m for m in log)
+    assert sum(" nm: mu " in m for m in log) == 1  # only the unfinished one
+    for k in ("mu", "kappa", "g", "phi"):
+        np.testing.assert_array_equal(resumed[k].values, full[k].values)
+    assert bool(resumed["done"].all())
+
+
+def test_resume_refuses_other_settings(sphere_data, tmp_path):
+    out = str(tmp_path / "r.nc")
+    fit_dataset(sphere_data, gamma=1.5, settings=SMALL, central_starts=1, wavelengths=[560.0], out=out)
+    with pytest.raises(ValueError, match="other data or settings"):
+        fit_dataset(sphere_data, gamma=2.0, settings=SMALL, central_starts=1, wavelengths=[560.0], out=out)
+
+
+def test_bad_fit_input_names_the_field(sphere_data):
+    with pytest.raises(ValueError, match="photons"):
+        FitSettings(photons=0)
+    with pytest.raises(ValueError, match="method"):
+        FitSettings(method="simplex")
+    with pytest.raises(ValueError, match="wavelengths"):
+        fit_dataset(sphere_data, gamma=1.5, wavelengths=[999.0])
+    with pytest.raises(ValueError, match="angles"):
+        build_scene(sphere_data, 560.0, angles=(10.0, 70.0))
+    with pytest.raises(ValueError, match="gamma"):
+        fit_dataset(sphere_data, gamma=-1.0)

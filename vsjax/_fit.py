@@ -1,0 +1,373 @@
+"""Point fits at one wavelength: (mu, kappa, g) for a fixed Gamma.
+
+Protocol: `fit_wavelength(scene, gamma, start, settings)` -> `PointFit`.
+
+Methods (`FitSettings.method`):
+
+- ``"gauss-newton"`` (default): Gauss-Newton on the residual vector over
+  (log mu, atanh g), kappa profiled, with a secant Jacobian (`_gauss_newton`).
+- ``"profile"``: Nelder-Mead over (log mu, atanh g) with kappa profiled
+  out: for each (mu, g) the walks are run once and the kappa that minimises Phi
+  is found from the same counts (`_objective.profile_kappa`), a 2-D search.
+- ``"nelder-mead"``: the paper's 3-D Nelder-Mead over (log mu, logit kappa,
+  atanh g), kept as the reference.
+
+Measured (tests/test_fit.py's thin-plate round trip, 8000 photons): Nelder-Mead
+stalls in a pit of the jittery common-random-number surface 20 percent from
+the truth along the mu-g valley (the direction the data pin least), where
+Gauss-Newton lands within 2.5 of its linearized MC standard deviations, with 60
+instead of ~300 evaluations.
+
+Both run optimistix's `NelderMead` with `y0` a tuple of scalar arrays.
+NOTE: optimistix 0.1.0 builds a degenerate initial simplex when `y0` is one
+array with several elements (two vertices coincide, the search is confined to
+a subspace and reports success away from the minimum), and its `y0_simplex`
+option refuses every simplex of dimension > 1 (it counts `x[1:].size` per leaf
+as the dimension).  A tuple of scalars gets a correct simplex;
+`tests/test_fit.py` checks the wrapper on functions with known minima.  Coordinates are shifted so that the search starts at 1
+in every direction: optimistix's tolerance atol + rtol |y| then acts as an
+absolute tolerance `rtol` on log mu, atanh g (and logit kappa).
+
+Stages: a first search with `photons_start` photons per configuration and a
+wide simplex, then one with `photons` from its optimum with a narrow simplex,
+then restarts from a fresh simplex around the optimum (the paper restarts
+because MC noise can stop Nelder-Mead early) until a restart no longer improves
+Phi by more than `rtol` relative, at most `restarts` times.  The photon count
+is a traced argument: every stage reuses one compilation, and by common random
+numbers the first photons of every stage are the same walks, so the surface
+only sharpens.  Stopping below the MC noise is pointless: the default tolerance
+(1e-3 in log mu and atanh g, i.e. 0.1 percent in mu) sits below the parameter
+scatter that the standard preset's MC noise causes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+
+from ._objective import Scene, model_values, phi, profile_kappa, residuals, scene_tally
+from ._phase import ghg_mean_cosine
+from ._slab import check_count, check_range
+
+METHODS = ("gauss-newton", "profile", "nelder-mead")
+
+# a start when nothing better is known: a milky plastic
+DEFAULT_START = dict(mu=0.1, kappa=1e-3, g=0.7)
+
+# g is kept inside (-G_MAX, G_MAX): the walk's phase sampling is exact there
+G_MAX = 0.995
+# forward-difference step of the Gauss-Newton Jacobian in log mu and atanh g:
+# wide against the scale over which common-random-number walks decorrelate
+# (~1 percent), small against the curvature of R and T
+FD_STEP = 0.05
+
+
+@dataclasses.dataclass(frozen=True)
+class FitSettings:
+    """How hard to search (see the module docstring); `FIT_PRESETS` has named ones."""
+
+    photons: int = 20_000
+    photons_start: int = 2_500
+    steps: int = 4000
+    restarts: int = 2
+    rtol: float = 1e-3
+    max_steps: int = 200
+    step_start: float = 0.15
+    step_final: float = 0.03
+    method: str = "gauss-newton"
+    precision: str = "float32"
+    seed: int = 0
+
+    def __post_init__(self):
+        check_count("photons", self.photons)
+        check_count("photons_start", self.photons_start)
+        check_count("steps", self.steps)
+        check_count("max_steps", self.max_steps)
+        check_count("restarts", self.restarts, 0)
+        check_range("rtol", self.rtol, 0, 1, low_open=True, high_open=True)
+        if self.method not in METHODS:
+            raise ValueError(f"method = {self.method!r} must be one of {METHODS}")
+        if self.photons_start > self.photons:
+            raise ValueError(f"photons_start = {self.photons_start} must be <= photons = {self.photons}")
+
+
+FIT_PRESETS = {
+    "quick": FitSettings(photons=5_000, photons_start=1_000, steps=3000, restarts=1, rtol=3e-3),
+    "standard": FitSettings(),
+    "precise": FitSettings(photons=100_000, photons_start=10_000, steps=6000, restarts=3, rtol=3e-4),
+}
+
+
+@dataclasses.dataclass
+class PointFit:
+    """One wavelength's fit for a fixed Gamma."""
+
+    mu: float
+    kappa: float
+    g: float
+    gamma: float
+    mean_cosine: float
+    phi: float
+    status: str  # "converged" or "max_restarts" or "failed: ..."
+    evaluations: int
+    wall_s: float
+    R_T: np.ndarray
+    T_T: np.ndarray
+    R_stderr: np.ndarray
+    T_stderr: np.ndarray
+    residuals: np.ndarray  # (2C,): sqrt(w) (model/data - 1), R's then T's
+    stages: list
+    uncertainty: dict = dataclasses.field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        out = {k: getattr(self, k) for k in ("mu", "kappa", "g", "gamma", "mean_cosine", "phi", "status", "evaluations", "wall_s")}
+        for k in ("R_T", "T_T", "R_stderr", "T_stderr", "residuals"):
+            out[k] = [float(x) for x in getattr(self, k)]
+        out["stages"] = self.stages
+        out["uncertainty"] = self.uncertainty
+        return out
+
+
+# ----------------------------------------------------------------------------
+# Parametrisation: unconstrained coordinates, shifted to start at 1
+
+
+def _logit(k):
+    return math.log(k) - math.log1p(-k)
+
+
+def _to_theta(mu, kappa, g, method):
+    g = min(max(g, -G_MAX + 1e-6), G_MAX - 1e-6)
+    if method != "nelder-mead":
+        return np.array([math.log(mu), math.atanh(g)])
+    kappa = min(max(kappa, 1e-7), 1 - 1e-7)
+    return np.array([math.log(mu), _logit(kappa), math.atanh(g)])
+
+
+def _params(theta, method):
+    """(mu, kappa or None, g) from unconstrained coordinates (jnp)."""
+    g = jnp.clip(jnp.tanh(theta[-1]), -G_MAX, G_MAX)
+    kappa = None if method != "nelder-mead" else 1 / (1 + jnp.exp(-theta[1]))
+    return jnp.exp(theta[0]), kappa, g
+
+
+def _objective(theta, args):
+    """Phi at unconstrained coordinates theta; aux: the kappa used."""
+    scene, gamma, photons, method = args
+    mu, kappa, g = _params(theta, method)
+    tally = scene_tally(scene, mu, g, gamma, photons)
+    if method != "nelder-mead":
+        kappa, _ = profile_kappa(scene, tally)
+    R, T, _, _ = model_values(scene, tally, kappa)
+    f = phi(scene, R, T)
+    return jnp.where(jnp.isfinite(f), f, jnp.inf), kappa
+
+
+def _shifted(y, args):
+    fn, fn_args, origin = args
+    return fn(origin + jnp.stack(y) - 1, fn_args)
+
+
+def nelder_mead(fn, fn_args, theta0, step: float, rtol: float, max_steps: int = 200):
+    """Minimise fn(theta, fn_args) -> (f, aux) with optimistix's Nelder-Mead from
+    a simplex of size `step` around theta0 (see the module NOTE); `fn` must be a
+    module-level function (it is part of the compiled program's cache key).
+
+    **Returns:** (theta, f, evaluations, ok)."""
+    theta0 = np.asarray(theta0, dtype=float)
+    dim = theta0.size
+    # the start y = 1 in every coordinate; optimistix puts vertex i at
+    # y + (adelta + rdelta y_i) e_i, so rdelta is the simplex size
+    solver = optx.NelderMead(rtol=rtol, atol=1e-12, rdelta=step, adelta=0.0)
+    y0 = tuple(jnp.ones(()) for _ in range(dim))
+    sol = optx.minimise(
+        _shifted, solver, y0, (fn, fn_args, jnp.asarray(theta0)), has_aux=True, max_steps=max_steps, throw=False,
+    )
+    f_best, best, _ = sol.state.best
+    theta = theta0 + np.asarray(jnp.stack(best)) - 1
+    stats = sol.stats
+    # every step evaluates two points; a shrink re-evaluates the simplex
+    evaluations = (dim + 1) + 2 * int(stats["num_steps"]) + (dim + 1) * int(stats.get("num_shrinkages", 0))
+    return theta, float(f_best), evaluations, bool(sol.result == optx.RESULTS.successful)
+
+
+def _nelder_mead(scene, gamma, photons, theta0, step, settings, rtol):
+    args = (scene, jnp.asarray(gamma, float), jnp.asarray(photons, jnp.int32), settings.method)
+    return nelder_mead(_objective, args, theta0, step, rtol, settings.max_steps)
+
+
+def evaluate(scene: Scene, mu, kappa, g, gamma, photons):
+    """Model values, Phi and residuals at given parameters (full photons)."""
+    tally = scene_tally(scene, jnp.asarray(mu), jnp.asarray(g), jnp.asarray(gamma), jnp.asarray(photons, jnp.int32))
+    R, T, Rs, Ts = model_values(scene, tally, jnp.asarray(kappa))
+    return tuple(np.asarray(x, float) for x in (R, T, Rs, Ts)) + (
+        float(phi(scene, R, T)), np.asarray(residuals(scene, R, T), float),
+    )
+
+
+@eqx.filter_jit
+def _profiled_points(scene, gamma, photons, thetas):
+    """Residual vectors, profiled kappas and Phi at several (log mu, atanh g)."""
+
+    def one(theta):
+        mu, _, g = _params(theta, "profile")
+        tally = scene_tally(scene, mu, g, gamma, photons)
+        kappa, _ = profile_kappa(scene, tally)
+        R, T, _, _ = model_values(scene, tally, kappa)
+        return residuals(scene, R, T), kappa
+
+    r, kappa = jax.lax.map(one, thetas)
+    return r, kappa, jnp.sum(r * r, axis=1)
+
+
+def _gauss_newton(scene, gamma, photons, theta, settings, max_iterations=10):
+    """Gauss-Newton on the residual vector over (log mu, atanh g), kappa
+    profiled, with a secant Jacobian from forward differences of `FD_STEP`.
+
+    NOTE: the walks are not differentiable in mu and g (their counts are
+    integers), and with common random numbers they are smooth only on scales
+    below ~1 percent: beyond, photons' fates decorrelate and the surface jitters
+    at the level of the MC standard error.  A secant over `FD_STEP` sees through
+    that jitter, so Gauss-Newton converges to the minimum of the smoothed
+    surface where a simplex stalls in a jitter pit; steps are not required to
+    lower Phi (a comparison of nearby points is jitter-dominated) but are
+    limited to `_MAX_STEP`.  Returns (theta, Phi, evaluations, converged)."""
+    g_, p_ = jnp.asarray(gamma, float), jnp.asarray(photons, jnp.int32)
+    evaluations, f0 = 0, math.inf
+    for _ in range(max_iterations):
+        pts = np.stack([theta, theta + FD_STEP * np.eye(2)[0], theta + FD_STEP * np.eye(2)[1]])
+        r, _, f = _profiled_points(scene, g_, p_, jnp.asarray(pts))
+        r, f0 = np.asarray(r, float), float(f[0])
+        evaluations += 3
+        J = (r[1:] - r[0]).T / FD_STEP  # (2C, 2)
+        step, *_ = np.linalg.lstsq(J, -r[0], rcond=None)
+        step = step * min(1.0, _MAX_STEP / max(np.max(np.abs(step)), 1e-300))
+        theta = theta + step
+        if np.max(np.abs(step)) < settings.rtol:
+            return theta, f0, evaluations, True
+    return theta, f0, evaluations, False
+
+
+_MAX_STEP = 0.3  # a trust region: at most a factor e^0.3 in mu per iteration
+
+
+def fit_wavelength(scene: Scene, gamma: float, start: dict | None = None, settings: FitSettings = FitSettings()) -> PointFit:
+    """Fit (mu, kappa, g) at fixed `gamma` (see the module docstring).
+
+    **Arguments:** a `Scene` (`_objective.build_scene`), Gamma, a start
+    {mu, kappa, g} (default `DEFAULT_START`), the settings.
+    """
+    check_range("gamma", gamma, 0, low_open=True)
+    t0 = time.perf_counter()
+    start = {**DEFAULT_START, **(start or {})}
+    m = settings.method
+    theta = _to_theta(start["mu"], start["kappa"], start["g"], m)
+    stages, evaluations, status = [], 0, "converged"
+    if m == "gauss-newton":
+        for photons in (settings.photons_start, settings.photons):
+            theta, f, ev, ok = _gauss_newton(scene, gamma, photons, theta, settings)
+            evaluations += ev
+            stages.append(dict(photons=photons, phi=f, evaluations=ev, ok=ok))
+        if not ok:
+            status = "max_iterations"
+        return _finish(scene, gamma, theta, m, settings, status, evaluations, stages, t0)
+    plan = [(settings.photons_start, settings.step_start), (settings.photons, settings.step_final)]
+    best_f = math.inf
+    for (photons, step), rtol in zip(plan, (10 * settings.rtol, settings.rtol)):
+        theta, f, ev, ok = _nelder_mead(scene, gamma, photons, theta, step, settings, rtol)
+        evaluations += ev
+        stages.append(dict(photons=photons, step=step, phi=f, evaluations=ev, ok=ok))
+        best_f = f
+    for _ in range(settings.restarts):
+        new, f, ev, ok = _nelder_mead(scene, gamma, settings.photons, theta, 5 * settings.rtol + settings.step_final / 3, settings, settings.rtol)
+        evaluations += ev
+        moved = float(np.max(np.abs(new - theta)))
+        stages.append(dict(photons=settings.photons, step="restart", phi=f, evaluations=ev, ok=ok, moved=moved))
+        improved = f < best_f * (1 - settings.rtol) - 1e-15
+        if f < best_f:
+            theta, best_f = new, f
+        if not improved and moved < 10 * settings.rtol:
+            break
+    else:
+        if settings.restarts:
+            status = "max_restarts"
+    return _finish(scene, gamma, theta, m, settings, status, evaluations, stages, t0)
+
+
+# step of the finite differences behind the linearized uncertainty, in log mu,
+# logit kappa and atanh g: wide enough to average over the jitter of the
+# common-random-number surface (its correlation is lost over ~1 percent)
+UNCERTAINTY_STEP = 0.05
+
+
+@eqx.filter_jit
+def _points_at(scene, gamma, photons, thetas):
+    """(R, T, R_stderr, T_stderr) at several (log mu, logit kappa, atanh g)."""
+
+    def one(theta):
+        mu, kappa, g = _params(theta, "nelder-mead")
+        return model_values(scene, scene_tally(scene, mu, g, gamma, photons), kappa)
+
+    return jax.lax.map(one, thetas)
+
+
+def linearized_uncertainty(scene: Scene, mu, kappa, g, gamma, photons) -> dict:
+    """Standard deviations of (mu, kappa, g, mean cosine) from the Jacobian of
+    the relative residuals (forward differences, `UNCERTAINTY_STEP`) and
+    sigma_i^2 = (data's relative uncertainty)^2 + (model's relative MC
+    standard error)^2, cov = (J^T S^-1 J)^-1; also the part due to the MC noise
+    alone (`*_mc`) and the weakest combination of parameters (`weakest`: the
+    direction in (log mu, logit kappa, atanh g) the data pin least).  A
+    linearisation: the posterior sampler gives the real thing."""
+    kappa = min(max(kappa, 1e-7), 1 - 1e-7)
+    theta = np.array([math.log(mu), _logit(kappa), math.atanh(g)])
+    h = UNCERTAINTY_STEP
+    pts = np.vstack([theta, theta + h * np.eye(3)])
+    R, T, Rs, Ts = (np.asarray(x, float) for x in _points_at(scene, jnp.asarray(gamma, float), jnp.asarray(photons, jnp.int32), jnp.asarray(pts)))
+    E = np.concatenate([np.asarray(scene.R_E, float), np.asarray(scene.T_E, float)])
+    model = np.concatenate([R, T], axis=1) / E  # (4, 2C)
+    mc = np.concatenate([Rs[0], Ts[0]]) / E
+    J = (model[1:] - model[0]).T / h  # (2C, 3)
+    out = {}
+    for tag, var in (("", np.asarray(scene.rel_uncertainty, float) ** 2 + mc**2), ("_mc", mc**2)):
+        F = J.T @ (J / var[:, None])
+        try:
+            cov = np.linalg.inv(F)
+        except np.linalg.LinAlgError:
+            cov = np.full((3, 3), np.inf)
+        s = np.sqrt(np.maximum(np.diag(cov), 0))
+        dmc = float(jax.grad(lambda x: ghg_mean_cosine(x, jnp.asarray(float(gamma))))(jnp.asarray(float(g))))
+        out[f"mu{tag}"] = mu * s[0]
+        out[f"kappa{tag}"] = kappa * (1 - kappa) * s[1]
+        out[f"g{tag}"] = (1 - g * g) * s[2]
+        out[f"mean_cosine{tag}"] = abs(dmc) * (1 - g * g) * s[2]
+        if not tag:
+            w, v = np.linalg.eigh(F)
+            out["weakest"] = [float(x) for x in v[:, 0] * np.sign(v[np.argmax(np.abs(v[:, 0])), 0])]
+            out["weakest_sigma"] = float(1 / math.sqrt(max(w[0], 1e-300)))
+    return {k: (float(v) if not isinstance(v, list) else v) for k, v in out.items()}
+
+
+def _finish(scene, gamma, theta, m, settings, status, evaluations, stages, t0) -> PointFit:
+    mu, kappa, g = (None if v is None else float(v) for v in _params(jnp.asarray(theta), m))
+    if m != "nelder-mead":  # the profiled kappa at the final walks
+        tally = scene_tally(scene, jnp.asarray(mu), jnp.asarray(g), jnp.asarray(gamma), jnp.asarray(settings.photons, jnp.int32))
+        kappa = float(profile_kappa(scene, tally)[0])
+        evaluations += 1
+    R, T, Rs, Ts, f, r = evaluate(scene, mu, kappa, g, gamma, settings.photons)
+    if not np.isfinite(f):
+        status = "failed: non-finite objective"
+    unc = linearized_uncertainty(scene, mu, kappa, g, gamma, settings.photons)
+    evaluations += 4
+    return PointFit(
+        mu=mu, kappa=kappa, g=g, gamma=float(gamma), mean_cosine=float(ghg_mean_cosine(jnp.asarray(g), jnp.asarray(float(gamma)))),
+        phi=f, status=status, evaluations=evaluations, wall_s=time.perf_counter() - t0,
+        R_T=R, T_T=T, R_stderr=Rs, T_stderr=Ts, residuals=r, stages=stages, uncertainty=unc,
+    )

@@ -1,0 +1,371 @@
+"""The paper's spectral procedure: Gamma at the central wavelength, then a sweep.
+
+Protocol: `fit_dataset(ds, ...)` -> an `xarray.Dataset` of results (one entry
+per wavelength), written to `out` after every wavelength and resumed from it.
+
+1. Gamma (`search_gamma`), unless fixed: at the wavelength nearest `start_nm`
+   (560 nm), inner fits of (mu, kappa, g) on a grid of Gamma values (each
+   warm-started from the previous one with g moved to keep the mean cosine),
+   then for each the normal-incidence BTDF of the thinnest plate against the
+   measured one: chi^2 over the measured points, with the per-distribution
+   scale factor of the paper profiled out (so only the shape counts) and
+   sigma^2 = (accuracy x model)^2 + (model's MC standard error)^2.  A quadratic
+   in Gamma fitted to chi^2 gives the minimum and the interval where chi^2 rises
+   by 1 above it (68 percent for one parameter).  If the parabola does not open
+   upwards or the interval reaches the ends of the grid, the data do not pin
+   Gamma: the result says so (`gamma_determined = False`, the interval is the
+   whole grid) and only the mean cosine is meaningful.
+2. Sweep: the central wavelength first (several starts; distinct minima are
+   recorded), then outwards in both directions, each wavelength warm-started
+   from its finished neighbour.  Where the warm-started fit is much worse than
+   the neighbour's (Phi more than `SUSPICIOUS` times larger) a second start from
+   the default point is tried; when the two land apart, the one closer to the
+   neighbour (continuity, as in the paper) is kept unless its Phi is clearly
+   worse.  The choice is recorded in `choice`.
+3. Resumption: the result file carries a hash of the data and settings; a rerun
+   with the same ones skips the finished wavelengths (their stored values also
+   seed the warm starts, so the resumed run ends where an uninterrupted one
+   would).  The file is replaced atomically after each wavelength, so an
+   interruption loses at most the wavelength being fitted.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import time
+from collections.abc import Callable
+
+import jax.numpy as jnp
+import numpy as np
+
+from ._estimate import forward
+from ._fit import DEFAULT_START, FitSettings, PointFit, fit_wavelength
+from ._interface import AbstractFace, Smooth
+from ._objective import PAPER_ANGLES, build_scene, goniometer_for
+from ._phase import ghg_g_for_mean_cosine, ghg_mean_cosine
+from ._synth import face_spec
+from ._version import __version__
+
+GAMMA_GRID = (1.5, 2.0, 2.5, 3.0, 3.5)
+SUSPICIOUS = 3.0
+# two fits are the same minimum when their parameters agree this well (relative)
+SAME_MINIMUM = 0.02
+
+
+@dataclasses.dataclass(frozen=True)
+class GammaSearch:
+    gamma: float
+    interval: tuple[float, float]
+    determined: bool
+    grid: tuple[float, ...]
+    chi2: tuple[float, ...]
+    points: int  # measured BTDF points in chi^2
+    note: str
+
+
+def _btdf_normal(ds, plate, wl):
+    """Measured BTDF at normal incidence (n_theta, n_phi) and its relative uncertainty."""
+    f = np.asarray(ds["BTDF"].sel(plate=plate, wavelength_nm=wl, incidence_deg=0.0).values, float)
+    acc = float(ds.attrs.get("declared_rel_accuracy", 0.07))
+    rel = np.full_like(f, acc)
+    if "BTDF_rel_uncertainty" in ds.data_vars:
+        r = np.asarray(ds["BTDF_rel_uncertainty"].sel(plate=plate, wavelength_nm=wl, incidence_deg=0.0).values, float)
+        rel = np.where(np.isfinite(r), r, acc)
+    return f, rel
+
+
+def btdf_chi2(ds, plate, wl, fit: PointFit, n, settings: FitSettings, front, back) -> tuple[float, int]:
+    """chi^2 of the normal-incidence BTDF shape of `plate` at the fitted parameters."""
+    gon = goniometer_for(ds)
+    f_E, rel = _btdf_normal(ds, plate, wl)
+    mask = np.isfinite(f_E) & gon.mask("BTDF", 0.0)
+    e = forward(
+        float(ds["thickness_mm"].sel(plate=plate)), n, fit.mu, fit.kappa, fit.g, fit.gamma, 0.0,
+        photons=settings.photons * 4, steps=settings.steps, seed=settings.seed, precision=settings.precision,
+        grid=gon.grid(), front=front, back=back,
+    )
+    f_T, err = np.asarray(e.btdf, float), np.asarray(e.btdf_stderr, float)
+    omega = gon.projected_solid_angle()
+    it, _ = gon.delta_bin(0.0)
+    f_T = f_T.copy()
+    f_T[it] += float(e.T_direct) / omega[it].sum()
+    fT, fE, r, s_mc = f_T[mask], f_E[mask], rel[mask], err[mask]
+    # the scale factor that best matches the shapes (weights 1/(rel f_T)^2)
+    w = 1 / np.maximum(r * fT, 1e-300) ** 2
+    s = float(np.sum(w * fT * fE) / np.sum(w * fT * fT))
+    sigma2 = (r * s * fT) ** 2 + (s * s_mc) ** 2
+    return float(np.sum((s * fT - fE) ** 2 / sigma2)), int(mask.sum())
+
+
+def _interval_from_parabola(grid, chi2):
+    g, c = np.asarray(grid, float), np.asarray(chi2, float)
+    lo_end, hi_end = float(g[0]), float(g[-1])
+    if g.size < 3:
+        return float(g[np.argmin(c)]), (lo_end, hi_end), False, "fewer than 3 Gamma values"
+    a, b, c0 = np.polyfit(g, c, 2)
+    if not a > 0:
+        return float(g[np.argmin(c)]), (lo_end, hi_end), False, (
+            "chi^2 does not curve upwards in Gamma: the data do not pin Gamma, only the mean cosine is determined"
+        )
+    best = -b / (2 * a)
+    half = math.sqrt(1 / a)  # chi^2 rises by 1 at best +- sqrt(1/a)
+    lo, hi = best - half, best + half
+    if lo <= lo_end or hi >= hi_end or not (lo_end <= best <= hi_end):
+        best = min(max(best, lo_end), hi_end)
+        return float(best), (max(lo, lo_end), min(hi, hi_end)), False, (
+            "the data do not pin Gamma within the searched range: only the mean cosine is determined"
+        )
+    return float(best), (float(lo), float(hi)), True, "chi^2 parabola, interval where it rises by 1"
+
+
+def search_gamma(ds, wl, scene_for, start, settings: FitSettings, n, front, back, grid=GAMMA_GRID, progress=None):
+    """Gamma at wavelength `wl` (see the module docstring); returns (GammaSearch, fits)."""
+    thinnest = str(ds["plate"].values[int(np.argmin(ds["thickness_mm"].values))])
+    fits, chi2, points = [], [], 0
+    cur = dict(start)
+    for gamma in grid:
+        if fits:  # keep the previous mean cosine: the direction R and T barely feel
+            mc = fits[-1].mean_cosine
+            cur = dict(mu=fits[-1].mu, kappa=fits[-1].kappa, g=float(ghg_g_for_mean_cosine(jnp.asarray(mc), jnp.asarray(gamma))))
+        fit = fit_wavelength(scene_for(gamma), gamma, cur, settings)
+        c, points = btdf_chi2(ds, thinnest, wl, fit, n, settings, front, back)
+        fits.append(fit)
+        chi2.append(c)
+        if progress:
+            progress(f"Gamma {gamma:g}: chi2 {c:.1f}")
+    best, interval, determined, note = _interval_from_parabola(grid, chi2)
+    return GammaSearch(best, interval, determined, tuple(grid), tuple(chi2), points, note), fits
+
+
+def _order(wavelengths: np.ndarray, start_nm: float) -> list[tuple[int, int | None]]:
+    """(index, neighbour index it warm-starts from): the centre, then outwards."""
+    c = int(np.argmin(np.abs(wavelengths - start_nm)))
+    up = [(i, i - 1) for i in range(c + 1, wavelengths.size)]
+    down = [(i, i + 1) for i in range(c - 1, -1, -1)]
+    return [(c, None)] + up + down
+
+
+def _distance(a: PointFit, b: PointFit) -> float:
+    return max(abs(math.log(a.mu / b.mu)), abs(math.log(max(a.kappa, 1e-12) / max(b.kappa, 1e-12))) / 10, abs(a.g - b.g))
+
+
+def _choose(fits: list[PointFit], neighbour: PointFit | None) -> tuple[PointFit, str]:
+    best = min(fits, key=lambda f: f.phi)
+    distinct = [f for f in fits if _distance(f, best) > SAME_MINIMUM]
+    if not distinct:
+        return best, "single minimum" if len(fits) > 1 else "warm start"
+    if neighbour is None:
+        return best, f"{len(distinct) + 1} distinct minima from {len(fits)} starts; lowest Phi kept"
+    near = min(fits, key=lambda f: _distance(f, neighbour))
+    if near.phi <= 2 * best.phi + 1e-12:
+        return near, f"distinct minima; the one continuous with the neighbour kept (Phi {near.phi:.3g} vs {best.phi:.3g})"
+    return best, f"distinct minima; lowest Phi kept (the continuous one had Phi {near.phi:.3g})"
+
+
+RESULT_VARS = ("mu", "kappa", "g", "gamma", "mean_cosine", "phi", "evaluations", "wall_s")
+# linearized standard deviations (`_fit.linearized_uncertainty`), stored as sigma_<key>
+SIGMA_KEYS = ("mu", "kappa", "g", "mean_cosine", "mu_mc", "kappa_mc", "g_mc", "mean_cosine_mc")
+
+
+def _settings_hash(ds, settings: dict) -> str:
+    h = hashlib.sha256(json.dumps(settings, sort_keys=True).encode())
+    for name in sorted(ds.data_vars):
+        h.update(name.encode())
+        h.update(np.ascontiguousarray(np.asarray(ds[name].values, dtype=float)).tobytes())
+    return h.hexdigest()
+
+
+def _result_dataset(wl, labels, done: dict, settings: dict, digest: str, gamma_search):
+    import xarray as xr
+
+    W, C = wl.size, len(labels)
+    nan = lambda *shape: np.full(shape, np.nan)
+    v = {k: nan(W) for k in RESULT_VARS}
+    v.update({f"sigma_{k}": nan(W) for k in SIGMA_KEYS})
+    per = {k: nan(W, C) for k in ("R_E", "T_E", "R_T", "T_T", "R_stderr", "T_stderr")}
+    status, choice = np.full(W, "", dtype=object), np.full(W, "", dtype=object)
+    gi = nan(W, 2)
+    for i, entry in done.items():
+        fit, meta = entry
+        for k in RESULT_VARS:
+            v[k][i] = getattr(fit, k)
+        for k in SIGMA_KEYS:
+            v[f"sigma_{k}"][i] = fit.uncertainty.get(k, np.nan)
+        for k in ("R_T", "T_T", "R_stderr", "T_stderr"):
+            per[k][i, : len(getattr(fit, k))] = getattr(fit, k)
+        per["R_E"][i, : len(meta["R_E"])] = meta["R_E"]
+        per["T_E"][i, : len(meta["T_E"])] = meta["T_E"]
+        status[i], choice[i] = fit.status, meta["choice"]
+        gi[i] = meta.get("gamma_interval", (np.nan, np.nan))
+    data = {k: ("wavelength_nm", x) for k, x in v.items()}
+    data.update({k: (("wavelength_nm", "config"), x) for k, x in per.items()})
+    data["status"] = ("wavelength_nm", status.astype(str))
+    data["choice"] = ("wavelength_nm", choice.astype(str))
+    data["done"] = ("wavelength_nm", np.isin(np.arange(W), list(done)))
+    data["gamma_interval"] = (("wavelength_nm", "bound"), gi)
+    attrs = dict(
+        vsjax_version=__version__, settings=json.dumps(settings, sort_keys=True), settings_hash=digest,
+        seed=int(settings["fit"]["seed"]),
+    )
+    if gamma_search is not None:
+        attrs["gamma_search"] = json.dumps(dataclasses.asdict(gamma_search))
+    coords = dict(wavelength_nm=wl, config=[f"{p}@{a:g}" for p, a in labels], bound=["low", "high"])
+    return xr.Dataset(data, coords=coords, attrs=attrs)
+
+
+def _write_atomic(res, out):
+    tmp = f"{out}.tmp"
+    res.to_netcdf(tmp, engine="h5netcdf")
+    os.replace(tmp, out)
+
+
+def _load_done(out, digest, labels):
+    """Finished wavelengths of an earlier run with the same data and settings."""
+    import xarray as xr
+
+    if out is None or not os.path.exists(out):
+        return {}, None
+    with xr.open_dataset(out, engine="h5netcdf") as old:
+        old = old.load()
+    if old.attrs.get("settings_hash") != digest:
+        raise ValueError(
+            f"out = {out}: holds a run with other data or settings; remove it or choose another --out"
+        )
+    done = {}
+    for i in np.flatnonzero(np.asarray(old["done"].values)):
+        sel = lambda k: np.asarray(old[k].values[i], float)
+        fit = PointFit(
+            **{k: float(old[k].values[i]) for k in RESULT_VARS if k not in ("evaluations",)},
+            evaluations=int(old["evaluations"].values[i]), status=str(old["status"].values[i]),
+            R_T=sel("R_T"), T_T=sel("T_T"), R_stderr=sel("R_stderr"), T_stderr=sel("T_stderr"),
+            residuals=np.array([]), stages=[],
+            uncertainty={k: float(old[f"sigma_{k}"].values[i]) for k in SIGMA_KEYS},
+        )
+        meta = dict(R_E=sel("R_E"), T_E=sel("T_E"), choice=str(old["choice"].values[i]),
+                    gamma_interval=tuple(np.asarray(old["gamma_interval"].values[i], float)))
+        done[int(i)] = (fit, meta)
+    gs = old.attrs.get("gamma_search")
+    gamma_search = None
+    if gs:
+        d = json.loads(gs)
+        gamma_search = GammaSearch(**{**d, "interval": tuple(d["interval"]), "grid": tuple(d["grid"]), "chi2": tuple(d["chi2"])})
+    return done, gamma_search
+
+
+def fit_dataset(
+    ds,
+    *,
+    gamma: float | None = None,
+    gamma_grid=GAMMA_GRID,
+    per_wavelength_gamma: bool = False,
+    settings: FitSettings = FitSettings(),
+    start_nm: float = 560.0,
+    wavelengths=None,
+    angles=PAPER_ANGLES,
+    weights: dict | None = None,
+    plates=None,
+    source: str = "auto",
+    n: float | None = None,
+    front: AbstractFace = Smooth(),
+    back: AbstractFace = Smooth(),
+    start: dict | None = None,
+    central_starts: int = 3,
+    out: str | None = None,
+    progress: Callable[[str], None] | None = None,
+    on_wavelength: Callable[[int, float], None] | None = None,
+):
+    """Fit every wavelength of `ds` (see the module docstring).
+
+    **Arguments:** `gamma` fixes Gamma (None: searched on `gamma_grid` at the
+    wavelength nearest `start_nm`, or at every wavelength with
+    `per_wavelength_gamma`); `settings` (`FitSettings`); `wavelengths` a subset
+    (nm); `angles`, `weights`, `plates`, `source` as in `build_scene`; `n`
+    overrides the dataset's host index; the faces; `start` {mu, kappa, g};
+    `central_starts` how many starts at the first wavelength (to find distinct
+    minima); `out` the result file (netCDF; resumed if it exists); `progress(msg)` and
+    `on_wavelength(k, nm)` callbacks (after the k-th finished wavelength).
+
+    **Returns:** the result as an `xarray.Dataset`.
+    """
+    from ._dataset import host_index
+
+    wl_all = np.asarray(ds["wavelength_nm"].values, float)
+    if wavelengths is None:
+        wl = wl_all
+    else:
+        wl = np.asarray(sorted(float(w) for w in np.atleast_1d(wavelengths)))
+        missing = [w for w in wl if w not in set(wl_all)]
+        if missing:
+            raise ValueError(f"wavelengths: {missing} nm not in the dataset ({wl_all.min():g}-{wl_all.max():g} nm)")
+    if gamma is not None and not (gamma > 0):
+        raise ValueError(f"gamma = {gamma!r} must be > 0")
+    record = dict(
+        fit=dataclasses.asdict(settings), gamma=gamma, gamma_grid=list(gamma_grid),
+        per_wavelength_gamma=per_wavelength_gamma, start_nm=start_nm, central_starts=central_starts, angles=[float(a) for a in angles],
+        weights=weights, plates=None if plates is None else [str(p) for p in plates], source=source, n=n,
+        front=face_spec(front), back=face_spec(back), start=start, wavelengths=wl.tolist(), vsjax_version=__version__,
+    )
+    digest = _settings_hash(ds, record)
+    labels_ref = None
+    done, gamma_search = _load_done(out, digest, None)
+    if progress and done:
+        progress(f"resuming: {len(done)} of {wl.size} wavelengths already fitted")
+    base = {**DEFAULT_START, **(start or {})}
+    finished = len(done)
+
+    def scene_at(w, g_value):
+        return build_scene(
+            ds, w, gamma_fixed_hg=(g_value == 1.5), angles=angles, weights=weights, plates=plates, source=source, n=n,
+            photons=settings.photons, steps=settings.steps, seed=settings.seed, precision=settings.precision,
+            front=front, back=back,
+        )
+
+    for i, j in _order(wl, start_nm):
+        w = float(wl[i])
+        n_w = float(host_index(ds, w)) if n is None else float(n)
+        if labels_ref is None:
+            labels_ref = scene_at(w, 1.5 if gamma is None else gamma).labels
+        if i in done:
+            continue
+        t0 = time.perf_counter()
+        neighbour = done[j][0] if j is not None and j in done else None
+        meta = {}
+        g_here = gamma
+        if gamma is None and (per_wavelength_gamma or gamma_search is None):
+            warm = base if neighbour is None else dict(mu=neighbour.mu, kappa=neighbour.kappa, g=neighbour.g)
+            gs, _ = search_gamma(
+                ds, w, lambda gm: scene_at(w, gm), warm, settings, n_w, front, back, gamma_grid, progress,
+            )
+            if not per_wavelength_gamma:
+                gamma_search = gs
+            g_here = gs.gamma
+            meta["gamma_interval"] = gs.interval
+        elif gamma is None:
+            g_here = gamma_search.gamma
+            meta["gamma_interval"] = gamma_search.interval
+        scene = scene_at(w, g_here)
+        if neighbour is None:
+            starts = [base, dict(base, mu=base["mu"] * 2, g=base["g"] - 0.15), dict(base, mu=base["mu"] / 2, g=min(base["g"] + 0.15, 0.95))]
+            starts = starts[: max(central_starts, 1)]
+        else:
+            starts = [dict(mu=neighbour.mu, kappa=neighbour.kappa, g=neighbour.g)]
+        fits = [fit_wavelength(scene, g_here, s, settings) for s in starts]
+        if neighbour is not None and fits[0].phi > SUSPICIOUS * max(neighbour.phi, 1e-12):
+            fits.append(fit_wavelength(scene, g_here, base, settings))
+        fit, meta["choice"] = _choose(fits, neighbour)
+        fit.wall_s = time.perf_counter() - t0
+        fit.evaluations = sum(f.evaluations for f in fits)
+        meta["R_E"], meta["T_E"] = np.asarray(scene.R_E, float), np.asarray(scene.T_E, float)
+        done[i] = (fit, meta)
+        finished += 1
+        if out is not None:
+            _write_atomic(_result_dataset(wl, labels_ref, done, record, digest, gamma_search), out)
+        if progress:
+            progress(f"{w:g} nm: mu {fit.mu:.4g} kappa {fit.kappa:.3g} g {fit.g:.4f} Phi {fit.phi:.2e} ({fit.wall_s:.1f} s)")
+        if on_wavelength:
+            on_wavelength(finished, w)
+    return _result_dataset(wl, labels_ref, done, record, digest, gamma_search)
