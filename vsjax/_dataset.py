@@ -1082,7 +1082,11 @@ def write_netcdf(ds: xr.Dataset, path) -> None:
     _refuse_invalid(ds)
     out = ds.copy()
     out.attrs = {k: v for k, v in ds.attrs.items() if k != "validation_warnings"}
-    out.to_netcdf(path, engine="h5netcdf")
+    # lossless compression: the NaN of unmeasured points and the byte-shuffled
+    # mantissas of noisy values pack well
+    encoding = {v: {"compression": "gzip", "compression_opts": 4, "shuffle": True}
+                for v in out.data_vars if out[v].dtype.kind == "f" and out[v].ndim >= 2}
+    out.to_netcdf(path, engine="h5netcdf", encoding=encoding)
 
 
 def write_csv(ds: xr.Dataset, path) -> None:
