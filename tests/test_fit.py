@@ -150,3 +150,36 @@ def test_bad_fit_input_names_the_field(sphere_data):
         build_scene(sphere_data, 560.0, angles=(10.0, 70.0))
     with pytest.raises(ValueError, match="gamma"):
         fit_dataset(sphere_data, gamma=-1.0)
+
+
+# --- against an independent code: adding-doubling (iadpython) ----------------------
+
+IAD_TRUTH = dict(mu=0.1, kappa=0.1, g=0.5)
+IAD_PLATES = {"b1": 0.1, "b2": 0.2, "b4": 0.4}  # optical thicknesses 1, 2, 4
+
+
+def test_fit_of_adding_doubling_integrals():
+    """Integral-only data (R, T of 3 plates x 4 angles, smooth faces, Gamma 1.5)
+    computed by iadpython (tests/iad_reference.py) are fitted back to the
+    generating (mu, kappa, g) within 4 linearized MC standard deviations (the
+    adding-doubling values are exact to ~1e-5, so the model's MC noise is all
+    there is).  With 2e4 photons that is 5-8 percent; the README's table gives
+    the errors against photons (the issue's 2 percent needs ~1e5)."""
+    from iad_reference import iad_rt_converged
+
+    angles = (10.0, 20.0, 30.0, 45.0)
+    R = np.full((3, 1, 4), np.nan)
+    T = np.full((3, 1, 4), np.nan)
+    for i, h in enumerate(IAD_PLATES.values()):
+        for k, a in enumerate(angles):
+            x = iad_rt_converged(1 - IAD_TRUTH["kappa"], h / IAD_TRUTH["mu"], IAD_TRUTH["g"], 1.495, a)
+            R[i, 0, k], T[i, 0, k] = x["R"], x["T"]
+    ds = vsjax.make_dataset(dict(IAD_PLATES), [560.0], incidence_deg=np.asarray(angles), R=R, T=T, n=1.495,
+                            provenance="iadpython 0.5.3 adding-doubling")
+    settings = FitSettings(photons=20_000, photons_start=4000, steps=400, restarts=0, rtol=2e-3)
+    scene = build_scene(ds, 560.0, photons=settings.photons, steps=400, gamma_fixed_hg=True)
+    fit = fit_wavelength(scene, 1.5, None, settings)
+    for name in ("mu", "kappa", "g"):
+        sigma = fit.uncertainty[f"{name}_mc"]
+        assert sigma < 0.03 * IAD_TRUTH[name]  # the test can tell a 10 percent error
+        assert abs(getattr(fit, name) - IAD_TRUTH[name]) < 4 * sigma, (name, getattr(fit, name), sigma)
