@@ -82,3 +82,18 @@ def test_fit_bad_input_exits_2(tiny_dataset, tmp_path, capsys):
     assert code == 2 and "missing.csv" in err
     code, _, err = run(capsys, "fit", str(tiny_dataset), "--gamma", "1.5", "--wavelengths", "999")
     assert code == 2 and "wavelengths" in err
+
+
+def test_relief_from_the_bundled_peak(tmp_path, capsys):
+    """The bundled sample's relief is Beckmann 0.05: the peak gives it back."""
+    from vsjax.data import default_dataset_path
+
+    table = tmp_path / "relief.csv"
+    code, out, err = run(capsys, "relief", default_dataset_path(), "--out", str(table), "--figure", str(tmp_path / "p.png"), "--json")
+    assert code == 0, err
+    doc = json.loads(out)
+    assert doc["alpha_rms"] == pytest.approx(0.05, rel=0.1)
+    assert doc["converged"] and table.exists() and (tmp_path / "p.png").exists()
+    from vsjax import Tabulated
+
+    assert Tabulated.from_file(str(table)).alpha == pytest.approx(doc["alpha_rms"], rel=1e-3)

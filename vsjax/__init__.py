@@ -29,7 +29,8 @@ from ._phase import (
     HenyeyGreenstein as HenyeyGreenstein,
     Isotropic as Isotropic,
 )
-from ._relief import AbstractRelief as AbstractRelief, Beckmann as Beckmann, GGX as GGX
+from ._peak import PeakFit as PeakFit, recover_relief as recover_relief, recover_relief_from_dataset as recover_relief_from_dataset
+from ._relief import AbstractRelief as AbstractRelief, Beckmann as Beckmann, GGX as GGX, Tabulated as Tabulated
 from ._slab import Medium as Medium, Slab as Slab
 from ._version import __version__ as __version__
 from ._walk import AngularGrid as AngularGrid, Walk as Walk, WalkTally as WalkTally, ballistic as ballistic, walk as walk

@@ -240,22 +240,39 @@ def _gauss_newton(scene, gamma, photons, theta, settings, max_iterations=10):
     lower Phi (a comparison of nearby points is jitter-dominated) but are
     limited to `_MAX_STEP`.  Returns (theta, Phi, evaluations, converged)."""
     g_, p_ = jnp.asarray(gamma, float), jnp.asarray(photons, jnp.int32)
-    evaluations, f0 = 0, math.inf
+    evaluations, best, stale = 0, (math.inf, theta), 0
     for _ in range(max_iterations):
         pts = np.stack([theta, theta + FD_STEP * np.eye(2)[0], theta + FD_STEP * np.eye(2)[1]])
         r, _, f = _profiled_points(scene, g_, p_, jnp.asarray(pts))
         r, f0 = np.asarray(r, float), float(f[0])
         evaluations += 3
+        # at the noise floor the iterates wander in the jitter: keep the best
+        # point seen and stop once two iterations in a row have not improved it
+        if f0 < best[0] * (1 - settings.rtol):
+            best, stale = (f0, theta), 0
+        else:
+            stale += 1
+            if f0 < best[0]:
+                best = (f0, theta)
+            if stale >= 2:
+                return best[1], best[0], evaluations, True
         J = (r[1:] - r[0]).T / FD_STEP  # (2C, 2)
         step, *_ = np.linalg.lstsq(J, -r[0], rcond=None)
         step = step * min(1.0, _MAX_STEP / max(np.max(np.abs(step)), 1e-300))
-        theta = theta + step
         if np.max(np.abs(step)) < settings.rtol:
-            return theta, f0, evaluations, True
-    return theta, f0, evaluations, False
+            return best[1], best[0], evaluations, True
+        theta = theta + step
+    return best[1], best[0], evaluations, False
 
 
 _MAX_STEP = 0.3  # a trust region: at most a factor e^0.3 in mu per iteration
+
+
+def sized(scene: Scene, photons: int) -> Scene:
+    """The scene compiled for `photons` photons per configuration: the walk has
+    as many lanes as photons (up to its lane cap), so a stage with fewer photons
+    runs narrower (one more compilation, several times cheaper per evaluation)."""
+    return eqx.tree_at(lambda s: s.config.n_photons, scene, int(photons))
 
 
 def fit_wavelength(scene: Scene, gamma: float, start: dict | None = None, settings: FitSettings = FitSettings()) -> PointFit:
@@ -272,7 +289,7 @@ def fit_wavelength(scene: Scene, gamma: float, start: dict | None = None, settin
     stages, evaluations, status = [], 0, "converged"
     if m == "gauss-newton":
         for photons in (settings.photons_start, settings.photons):
-            theta, f, ev, ok = _gauss_newton(scene, gamma, photons, theta, settings)
+            theta, f, ev, ok = _gauss_newton(sized(scene, photons), gamma, photons, theta, settings)
             evaluations += ev
             stages.append(dict(photons=photons, phi=f, evaluations=ev, ok=ok))
         if not ok:
@@ -281,7 +298,7 @@ def fit_wavelength(scene: Scene, gamma: float, start: dict | None = None, settin
     plan = [(settings.photons_start, settings.step_start), (settings.photons, settings.step_final)]
     best_f = math.inf
     for (photons, step), rtol in zip(plan, (10 * settings.rtol, settings.rtol)):
-        theta, f, ev, ok = _nelder_mead(scene, gamma, photons, theta, step, settings, rtol)
+        theta, f, ev, ok = _nelder_mead(sized(scene, photons), gamma, photons, theta, step, settings, rtol)
         evaluations += ev
         stages.append(dict(photons=photons, step=step, phi=f, evaluations=ev, ok=ok))
         best_f = f
@@ -301,49 +318,65 @@ def fit_wavelength(scene: Scene, gamma: float, start: dict | None = None, settin
     return _finish(scene, gamma, theta, m, settings, status, evaluations, stages, t0)
 
 
-# step of the finite differences behind the linearized uncertainty, in log mu,
-# logit kappa and atanh g: wide enough to average over the jitter of the
-# common-random-number surface (its correlation is lost over ~1 percent)
-UNCERTAINTY_STEP = 0.05
+# central-difference step behind the linearized uncertainty, in log mu and
+# atanh g: the weakest direction moves R and T by only ~0.3 percent per percent,
+# so a narrow difference would be dominated by the jitter of the
+# common-random-number surface (which inflates the Jacobian and understates
+# the uncertainty); R and T are smooth enough in log mu and atanh g for 10 percent
+UNCERTAINTY_STEP = 0.1
 
 
 @eqx.filter_jit
-def _points_at(scene, gamma, photons, thetas):
-    """(R, T, R_stderr, T_stderr) at several (log mu, logit kappa, atanh g)."""
+def _values_at(scene, gamma, photons, points, kappa):
+    """(R, T, R_stderr, T_stderr) at several (log mu, atanh g), one kappa."""
 
     def one(theta):
-        mu, kappa, g = _params(theta, "nelder-mead")
+        mu, _, g = _params(theta, "profile")
         return model_values(scene, scene_tally(scene, mu, g, gamma, photons), kappa)
 
-    return jax.lax.map(one, thetas)
+    return jax.lax.map(one, points)
+
+
+@eqx.filter_jit
+def _kappa_slope(scene, gamma, photons, theta, kappa, h):
+    """d(R, T)/d logit(kappa) at fixed walks (exact in kappa: the same counts)."""
+    mu, _, g = _params(theta, "profile")
+    tally = scene_tally(scene, mu, g, gamma, photons)
+    z = jnp.log(kappa) - jnp.log1p(-kappa)
+    up = model_values(scene, tally, 1 / (1 + jnp.exp(-(z + h))))
+    down = model_values(scene, tally, 1 / (1 + jnp.exp(-(z - h))))
+    return (up[0] - down[0]) / (2 * h), (up[1] - down[1]) / (2 * h)
 
 
 def linearized_uncertainty(scene: Scene, mu, kappa, g, gamma, photons) -> dict:
     """Standard deviations of (mu, kappa, g, mean cosine) from the Jacobian of
-    the relative residuals (forward differences, `UNCERTAINTY_STEP`) and
-    sigma_i^2 = (data's relative uncertainty)^2 + (model's relative MC
-    standard error)^2, cov = (J^T S^-1 J)^-1; also the part due to the MC noise
-    alone (`*_mc`) and the weakest combination of parameters (`weakest`: the
-    direction in (log mu, logit kappa, atanh g) the data pin least).  A
-    linearisation: the posterior sampler gives the real thing."""
+    the relative residuals and sigma_i^2 = (data's relative uncertainty)^2 +
+    (model's relative MC standard error)^2: cov = (J^T S^-1 J)^-1.  Also the part
+    due to the model's MC noise alone (`*_mc`) and the direction in (log mu,
+    logit kappa, atanh g) the data pin least (`weakest`, `weakest_sigma`).
+    Central differences of `UNCERTAINTY_STEP` in log mu and atanh g (4 walks),
+    exact differences in kappa.  A linearisation: the posterior sampler gives
+    the real thing."""
     kappa = min(max(kappa, 1e-7), 1 - 1e-7)
-    theta = np.array([math.log(mu), _logit(kappa), math.atanh(g)])
     h = UNCERTAINTY_STEP
-    pts = np.vstack([theta, theta + h * np.eye(3)])
-    R, T, Rs, Ts = (np.asarray(x, float) for x in _points_at(scene, jnp.asarray(gamma, float), jnp.asarray(photons, jnp.int32), jnp.asarray(pts)))
+    theta = np.array([math.log(mu), math.atanh(g)])
+    pts = np.vstack([theta, theta + h * np.eye(2), theta - h * np.eye(2)])
+    g_, p_, k_ = jnp.asarray(gamma, float), jnp.asarray(photons, jnp.int32), jnp.asarray(kappa)
+    R, T, Rs, Ts = (np.asarray(x, float) for x in _values_at(scene, g_, p_, jnp.asarray(pts), k_))
+    dR, dT = (np.asarray(x, float) for x in _kappa_slope(scene, g_, p_, jnp.asarray(theta), k_, 0.05))
     E = np.concatenate([np.asarray(scene.R_E, float), np.asarray(scene.T_E, float)])
-    model = np.concatenate([R, T], axis=1) / E  # (4, 2C)
+    model = np.concatenate([R, T], axis=1) / E  # (5, 2C)
     mc = np.concatenate([Rs[0], Ts[0]]) / E
-    J = (model[1:] - model[0]).T / h  # (2C, 3)
+    J = np.stack([(model[1] - model[3]) / (2 * h), np.concatenate([dR, dT]) / E, (model[2] - model[4]) / (2 * h)], axis=1)
+    dmc = float(jax.grad(lambda x: ghg_mean_cosine(x, jnp.asarray(float(gamma))))(jnp.asarray(float(g))))
     out = {}
     for tag, var in (("", np.asarray(scene.rel_uncertainty, float) ** 2 + mc**2), ("_mc", mc**2)):
-        F = J.T @ (J / var[:, None])
+        F = J.T @ (J / var[:, None])  # (3, 3) in (log mu, logit kappa, atanh g)
         try:
             cov = np.linalg.inv(F)
         except np.linalg.LinAlgError:
             cov = np.full((3, 3), np.inf)
         s = np.sqrt(np.maximum(np.diag(cov), 0))
-        dmc = float(jax.grad(lambda x: ghg_mean_cosine(x, jnp.asarray(float(gamma))))(jnp.asarray(float(g))))
         out[f"mu{tag}"] = mu * s[0]
         out[f"kappa{tag}"] = kappa * (1 - kappa) * s[1]
         out[f"g{tag}"] = (1 - g * g) * s[2]
@@ -365,7 +398,7 @@ def _finish(scene, gamma, theta, m, settings, status, evaluations, stages, t0) -
     if not np.isfinite(f):
         status = "failed: non-finite objective"
     unc = linearized_uncertainty(scene, mu, kappa, g, gamma, settings.photons)
-    evaluations += 4
+    evaluations += 5
     return PointFit(
         mu=mu, kappa=kappa, g=g, gamma=float(gamma), mean_cosine=float(ghg_mean_cosine(jnp.asarray(g), jnp.asarray(float(gamma)))),
         phi=f, status=status, evaluations=evaluations, wall_s=time.perf_counter() - t0,

@@ -334,17 +334,29 @@ def _fit(args) -> int:
 def _demo(args) -> int:
     import os
 
+    from ._peak import plot_peaks
     from .data import default_dataset_path
+    from .plot import plot_fit_spectra
 
     os.makedirs(args.out, exist_ok=True)
     ds = _load(default_dataset_path())
+    relief = None
+    if args.front == "recovered" or args.back == "recovered":
+        # the paper's first step: the relief from the specular peak (thinnest
+        # plate, all wavelengths), summarised by its RMS slope as a Beckmann relief
+        relief = _recover(ds)
+        plot_peaks(relief).savefig(os.path.join(args.out, "peaks.png"), dpi=120)
+        spec = f"beckmann:{relief.alpha_rms:.5f}"
+        print(f"relief from the specular peak: RMS slope {relief.alpha_rms:.4f} -> {spec}", file=sys.stderr)
+        args.front = spec if args.front == "recovered" else args.front
+        args.back = spec if args.back == "recovered" else args.back
     res = _run_fit(ds, args, os.path.join(args.out, "fit.nc"))
-    from .plot import plot_fit_spectra
-
     fig = plot_fit_spectra(res, ds)
     fig.savefig(os.path.join(args.out, "spectra.png"), dpi=120)
     doc = _fit_json(res)
     doc["out"] = args.out
+    if relief is not None:
+        doc["relief"] = {k: v for k, v in _relief_json(relief).items() if k not in ("theta_m_deg", "density")}
     if args.json:
         print(json.dumps(doc))
     else:
@@ -353,17 +365,55 @@ def _demo(args) -> int:
     return 0
 
 
-def _add_fit_options(p, preset_default: str):
+def _recover(ds, args_plate=None):
+    from ._peak import recover_relief_from_dataset
+
+    try:
+        return recover_relief_from_dataset(ds, plate=args_plate)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+
+
+def _relief_json(fit) -> dict:
+    return {
+        "alpha_rms": float(fit.alpha_rms), "mass": float(fit.mass),
+        "residual": {f"{k:g}": float(v) for k, v in fit.residual.items()},
+        "iterations": int(fit.iterations), "converged": bool(fit.converged),
+        "constrained_deg": [float(x) for x in fit.constrained_deg],
+        "theta_m_deg": [float(x) for x in fit.theta_m_deg], "density": [float(x) for x in fit.density],
+    }
+
+
+def _relief(args) -> int:
+    from ._peak import plot_peaks
+
+    ds = _load(args.data, args.n)
+    fit = _recover(ds, args.plate)
+    if args.out:
+        fit.relief().to_file(args.out)
+    if args.figure:
+        plot_peaks(fit).savefig(args.figure, dpi=120)
+    if args.json:
+        print(json.dumps(_relief_json(fit)))
+    else:
+        print(f"RMS slope {fit.alpha_rms:.4f}; relative peak residual " + ", ".join(
+            f"{k:g} deg: {v:.3f}" for k, v in fit.residual.items()))
+        if args.out:
+            print(f"slope density written to {args.out} (use --front table:{args.out})")
+    return 0
+
+
+def _add_fit_options(p, preset_default: str, wavelengths=None, gamma_grid="1.5,2,2.5,3,3.5", face="smooth"):
     from ._fit import FIT_PRESETS, METHODS
 
     p.add_argument("--gamma", type=float, help="fix Gamma (> 0); without it Gamma is searched as in the paper")
-    p.add_argument("--gamma-grid", default="1.5,2,2.5,3,3.5", help="Gamma values of the search (comma-separated, >= 3)")
+    p.add_argument("--gamma-grid", default=gamma_grid, help="Gamma values of the search (comma-separated, >= 3)")
     p.add_argument("--per-wavelength-gamma", action="store_true", help="search Gamma at every wavelength")
     p.add_argument("--n", type=float, help="host index (>= 1); default: from the dataset")
-    p.add_argument("--wavelengths", help="subset: LOW:HIGH:STEP or a comma-separated list (nm)")
+    p.add_argument("--wavelengths", default=wavelengths, help="subset: LOW:HIGH:STEP or a comma-separated list (nm)")
     p.add_argument("--source", choices=("auto", "sphere", "goniometer"), default="auto", help="where R_E, T_E come from")
-    p.add_argument("--front", default="smooth", help="front face of every plate: smooth, beckmann:A, ggx:A, table:FILE")
-    p.add_argument("--back", default="smooth", help="back face of every plate")
+    p.add_argument("--front", default=face, help="front face of every plate: smooth, beckmann:A, ggx:A, table:FILE")
+    p.add_argument("--back", default=face, help="back face of every plate")
     p.add_argument("--preset", choices=sorted(FIT_PRESETS), default=preset_default, help="speed/accuracy (see README)")
     p.add_argument("--method", choices=METHODS, help="profile (kappa profiled, 2-D Nelder-Mead) or nelder-mead (the paper's 3-D)")
     p.add_argument("--photons", type=int, help="photons per configuration at the end of a search")
@@ -419,7 +469,17 @@ def build_parser() -> argparse.ArgumentParser:
 
     demo = sub.add_parser("demo", help="the main job on the bundled virtual PMMA dataset")
     demo.add_argument("--out", default="vsjax-demo", help="folder for the result file and figures")
-    _add_fit_options(demo, "quick")
+    # faces: the relief recovered from the specular peak, as the paper does
+    _add_fit_options(demo, "quick", wavelengths="560,570", gamma_grid="1.5,2.5,3.5", face="recovered")
+
+    rel = sub.add_parser("relief", help="the front-face relief from the specular peak of the BRDF")
+    rel.add_argument("data", help="dataset file (.csv or .nc) with BRDF at 10 (and 20, 30) degrees")
+    rel.add_argument("--plate", help="plate to use (default: the thinnest)")
+    rel.add_argument("--n", type=float, help="host index (>= 1); default: from the dataset")
+    rel.add_argument("--out", help="write the slope density table (CSV, for --front table:FILE)")
+    rel.add_argument("--figure", help="write the measured vs modelled peaks (PNG)")
+    rel.add_argument("--json", action="store_true")
+    rel.set_defaults(func=_relief)
     demo.set_defaults(func=_demo)
     return parser
 
