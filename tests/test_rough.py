@@ -160,3 +160,33 @@ def test_visible_normals_follow_the_visible_distribution():
                 want = float((M[c] * density).sum())
                 assert abs(m[c].mean() - want) < 5 * m[c].std() / math.sqrt(N)
             assert np.all(m[0] * v[0] + m[2] * v[2] >= -1e-12)
+
+
+@pytest.mark.parametrize("name", ["beckmann", "ggx"])
+def test_single_scattering_btdf_from_inside_matches_the_analytic_model(name):
+    """The transmitted distribution: a beam enters an empty plate through a
+    smooth front at normal incidence and meets a rough back face from inside
+    (n = 1.495 -> 1).  What leaves the back on the first pass is (1 - R_F)
+    times the single-scattering microfacet BTDF (Walter et al. 2007, power
+    transport; tests/microfacet_reference.py, itself checked against Mitsuba's
+    roughdielectric).  Light the relief reflects comes back only after a second
+    reflection at the front (R_F ~ 0.04 of the back's ~0.04 reflection), about
+    0.2 percent of T spread over the hemisphere; the bins compared hold at least
+    5 percent of the peak, where that is below 1 percent of the bin's value,
+    allowed for in the tolerance."""
+    alpha = 0.2
+    n = 1.495
+    back = vsjax.Rough(RELIEFS[name](alpha), single_scattering=True)
+    photons = 200_000
+    e = _closed(vsjax.forward(1e-6, n, 1e3, 0.0, 0.0, incidence=0.0, photons=photons, steps=50, grid=GRID,
+                              back=back))
+    r_front = float(vsjax.fresnel_r(jnp.asarray(1.0), jnp.asarray(1.0), jnp.asarray(n)))
+    want = ref.binned_scattering(0.0, n, 1.0, alpha, name, GRID.theta_edges, GRID.phi_edges)
+    f_ref = (1 - r_front) * want.transmitted  # azimuth-symmetric at normal incidence
+    mc = np.asarray(e.btdf)
+    keep = f_ref >= 0.05 * f_ref.max()
+    p = ((1 - r_front) * want.transmitted_fraction)[keep]
+    se = np.sqrt(p * (1 - p) / photons) / want.projected_solid_angle[keep]
+    tol = 4 * se + want.transmitted_error[keep] + 0.01 * f_ref[keep]
+    bad = np.abs(mc[keep] - f_ref[keep]) > tol
+    assert keep.sum() >= 6 and not bad.any(), (mc[keep][bad], f_ref[keep][bad], se[bad])
