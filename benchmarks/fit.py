@@ -24,7 +24,6 @@ import sys
 import time
 
 import jax
-import numpy as np
 
 import vsjax
 from vsjax._fit import FIT_PRESETS, FitSettings, fit_wavelength
@@ -96,7 +95,7 @@ def main():
     os.makedirs(os.path.join(HERE, "results"), exist_ok=True)
     with open(os.path.join(HERE, "results", "fit.json"), "w") as f:
         json.dump(dict(meta=meta, rows=rows), f, indent=1)
-    print(f"wrote benchmarks/results/fit.json", file=sys.stderr)
+    print("wrote benchmarks/results/fit.json", file=sys.stderr)
 
 
 if __name__ == "__main__":

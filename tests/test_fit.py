@@ -18,7 +18,7 @@ import vsjax
 from vsjax._fit import FitSettings, fit_wavelength, nelder_mead
 from vsjax._objective import build_scene, phi_at_kappa, profile_kappa, scene_tally
 from vsjax._sweep import _interval_from_parabola, fit_dataset
-from vsjax._synth import Noise, synthesize
+from vsjax._synth import synthesize
 from vsjax._instrument import Goniometer
 
 PLATES = {"a": 0.2, "b": 0.3, "c": 0.5}
@@ -121,7 +121,7 @@ def test_resume_skips_finished_wavelengths_and_ends_identically(sphere_data, tmp
 
     with pytest.raises(KeyboardInterrupt):
         fit_dataset(sphere_data, out=out, on_wavelength=stop_after_first, **kw)
-    part = vsjax._sweep._load_done(out, full.attrs["settings_hash"], None)[0]
+    part = vsjax._sweep._load_done(out, full.attrs["settings_hash"])[0]
     assert len(part) == 1
     log = []
     resumed = fit_dataset(sphere_data, out=out, progress=log.append, **kw)

@@ -348,7 +348,7 @@ def _location(ds, dims, index) -> str:
 
 def _check_dataset(ds: xr.Dataset, source: str, rep: ValidationReport, rows_of: dict | None = None) -> None:
     """Structure, ranges and cross-checks of a dataset; messages name the variable."""
-    err, warn, ign = rep.errors, rep.warnings, rep.ignored
+    err, ign = rep.errors, rep.ignored
 
     def var(name):
         return f"{source}: variable {name}"

@@ -17,7 +17,6 @@ contributes once): sqrt((<x^2> - <x>^2) / (N - 1)).  Because the counts do not
 depend on kappa, any number of kappa values, and d/dkappa, reuse one walk.
 """
 
-import math
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -25,7 +24,7 @@ import numpy as np
 from jax import Array, lax
 
 from ._interface import Smooth
-from ._phase import AbstractPhase, GeneralizedHG, HenyeyGreenstein, Isotropic
+from ._phase import AbstractPhase, GeneralizedHG, HenyeyGreenstein
 from ._slab import check_count, check_range
 from ._walk import BACK, FRONT, INSIDE, LOST, MEASURED_BACK, MEASURED_FRONT, AngularGrid, Walk, WalkTally, walk
 

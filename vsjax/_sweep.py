@@ -46,7 +46,7 @@ from ._estimate import forward
 from ._fit import DEFAULT_START, FitSettings, PointFit, fit_wavelength
 from ._interface import AbstractFace, Smooth
 from ._objective import PAPER_ANGLES, build_scene, goniometer_for
-from ._phase import ghg_g_for_mean_cosine, ghg_mean_cosine
+from ._phase import ghg_g_for_mean_cosine
 from ._synth import face_spec
 from ._version import __version__
 
@@ -223,7 +223,7 @@ def _write_atomic(res, out):
     os.replace(tmp, out)
 
 
-def _load_done(out, digest, labels):
+def _load_done(out, digest):
     """Finished wavelengths of an earlier run with the same data and settings."""
     import xarray as xr
 
@@ -311,7 +311,7 @@ def fit_dataset(
     )
     digest = _settings_hash(ds, record)
     labels_ref = None
-    done, gamma_search = _load_done(out, digest, None)
+    done, gamma_search = _load_done(out, digest)
     if progress and done:
         progress(f"resuming: {len(done)} of {wl.size} wavelengths already fitted")
     base = {**DEFAULT_START, **(start or {})}
