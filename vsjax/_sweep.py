@@ -63,7 +63,7 @@ class GammaSearch:
     determined: bool
     grid: tuple[float, ...]
     chi2: tuple[float, ...]
-    points: int  # measured BTDF points in chi^2
+    points: int  # measured theta rings of the BTDF in chi^2
     note: str
 
 
@@ -93,12 +93,18 @@ def btdf_chi2(ds, plate, wl, fit: PointFit, n, settings: FitSettings, front, bac
     it, _ = gon.delta_bin(0.0)
     f_T = f_T.copy()
     f_T[it] += float(e.T_direct) / omega[it].sum()
-    fT, fE, r, s_mc = f_T[mask], f_E[mask], rel[mask], err[mask]
+    # at normal incidence the distribution is azimuth-averaged (design.md): the
+    # phi points of one theta ring are one measurement, so compare rings
+    w_ring = np.where(mask, omega, 0.0)
+    rings = w_ring.sum(axis=1) > 0
+    ring = lambda x: np.sum(np.where(mask, x, 0.0) * w_ring, axis=1)[rings] / w_ring.sum(axis=1)[rings]
+    fT, fE, r = ring(f_T), ring(f_E), ring(rel)
+    s_mc = np.sqrt(ring(err**2))  # the model's ring error (bins of one ring are one tally)
     # the scale factor that best matches the shapes (weights 1/(rel f_T)^2)
     w = 1 / np.maximum(r * fT, 1e-300) ** 2
     s = float(np.sum(w * fT * fE) / np.sum(w * fT * fT))
     sigma2 = (r * s * fT) ** 2 + (s * s_mc) ** 2
-    return float(np.sum((s * fT - fE) ** 2 / sigma2)), int(mask.sum())
+    return float(np.sum((s * fT - fE) ** 2 / sigma2)), int(rings.sum())
 
 
 def _interval_from_parabola(grid, chi2):
