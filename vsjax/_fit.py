@@ -12,21 +12,12 @@ Methods (`FitSettings.method`):
 - ``"nelder-mead"``: the paper's 3-D Nelder-Mead over (log mu, logit kappa,
   atanh g), kept as the reference.
 
-Measured (tests/test_fit.py's thin-plate round trip, 8000 photons): Nelder-Mead
-stalls in a pit of the jittery common-random-number surface 20 percent from
-the truth along the mu-g valley (the direction the data pin least), where
-Gauss-Newton lands within 2.5 of its linearized MC standard deviations, with 60
-instead of ~300 evaluations.
-
-Both run optimistix's `NelderMead` with `y0` a tuple of scalar arrays.
-NOTE: optimistix 0.1.0 builds a degenerate initial simplex when `y0` is one
-array with several elements (two vertices coincide, the search is confined to
-a subspace and reports success away from the minimum), and its `y0_simplex`
-option refuses every simplex of dimension > 1 (it counts `x[1:].size` per leaf
-as the dimension).  A tuple of scalars gets a correct simplex;
-`tests/test_fit.py` checks the wrapper on functions with known minima.  Coordinates are shifted so that the search starts at 1
-in every direction: optimistix's tolerance atol + rtol |y| then acts as an
-absolute tolerance `rtol` on log mu, atanh g (and logit kappa).
+Measured (`benchmarks/fit.py --quick`: three thin plates, 8e3 photons, data
+from 4e4 photons with another seed): Gauss-Newton 27 evaluations, errors below
+0.3 percent (MC sigma 2-5 percent); the profiled Nelder-Mead 266 evaluations,
+stalled 20 percent away along the mu-g valley (the direction the data pin
+least) in a pit of the jittery common-random-number surface; the paper's 3-D
+Nelder-Mead 429 evaluations, 70 percent away.
 
 Stages: a first search with `photons_start` photons per configuration and a
 wide simplex, then one with `photons` from its optimum with a narrow simplex,
