@@ -75,10 +75,10 @@ def test_profile_kappa_is_the_minimum_over_kappa(sphere_data):
     scene = build_scene(sphere_data, 560.0, photons=2000, steps=400, gamma_fixed_hg=True)
     tally = scene_tally(scene, jnp.asarray(0.1), jnp.asarray(0.7), jnp.asarray(1.5), jnp.asarray(2000, jnp.int32))
     kappa, f = profile_kappa(scene, tally)
-    grid = np.geomspace(1e-6, 0.9, 4001)
-    brute = np.asarray([float(phi_at_kappa(scene, tally, k)) for k in grid[::40]])
+    grid = np.geomspace(1e-6, 0.9, 101)
+    brute = np.asarray([float(phi_at_kappa(scene, tally, k)) for k in grid])
     assert float(f) <= brute.min() + 1e-12
-    k_best = grid[::40][np.argmin(brute)]
+    k_best = grid[np.argmin(brute)]
     assert abs(math.log(float(kappa) / k_best)) < 0.2
 
 

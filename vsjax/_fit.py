@@ -194,13 +194,24 @@ def _nelder_mead(scene, gamma, photons, theta0, step, settings, rtol):
     return nelder_mead(_objective, args, theta0, step, rtol, settings.max_steps)
 
 
+@eqx.filter_jit
+def _evaluate(scene, mu, kappa, g, gamma, photons, profile: bool):
+    tally = scene_tally(scene, mu, g, gamma, photons)
+    if profile:
+        kappa, _ = profile_kappa(scene, tally)
+    R, T, Rs, Ts = model_values(scene, tally, kappa)
+    return kappa, R, T, Rs, Ts, phi(scene, R, T), residuals(scene, R, T)
+
+
 def evaluate(scene: Scene, mu, kappa, g, gamma, photons):
-    """Model values, Phi and residuals at given parameters (full photons)."""
-    tally = scene_tally(scene, jnp.asarray(mu), jnp.asarray(g), jnp.asarray(gamma), jnp.asarray(photons, jnp.int32))
-    R, T, Rs, Ts = model_values(scene, tally, jnp.asarray(kappa))
-    return tuple(np.asarray(x, float) for x in (R, T, Rs, Ts)) + (
-        float(phi(scene, R, T)), np.asarray(residuals(scene, R, T), float),
+    """(kappa, R_T, T_T, R_stderr, T_stderr, Phi, residuals) at given parameters,
+    one compiled call; `kappa=None` profiles it from the same walks."""
+    out = _evaluate(
+        scene, jnp.asarray(mu), jnp.asarray(0.0 if kappa is None else kappa), jnp.asarray(g),
+        jnp.asarray(gamma, float), jnp.asarray(photons, jnp.int32), kappa is None,
     )
+    kappa, R, T, Rs, Ts, f, r = (np.asarray(x, float) for x in out)
+    return float(kappa), R, T, Rs, Ts, float(f), r
 
 
 @eqx.filter_jit
@@ -380,12 +391,10 @@ def linearized_uncertainty(scene: Scene, mu, kappa, g, gamma, photons) -> dict:
 
 
 def _finish(scene, gamma, theta, m, settings, status, evaluations, stages, t0) -> PointFit:
+    # kappa None (the 2-D methods): profiled from the final walks
     mu, kappa, g = (None if v is None else float(v) for v in _params(jnp.asarray(theta), m))
-    if m != "nelder-mead":  # the profiled kappa at the final walks
-        tally = scene_tally(scene, jnp.asarray(mu), jnp.asarray(g), jnp.asarray(gamma), jnp.asarray(settings.photons, jnp.int32))
-        kappa = float(profile_kappa(scene, tally)[0])
-        evaluations += 1
-    R, T, Rs, Ts, f, r = evaluate(scene, mu, kappa, g, gamma, settings.photons)
+    kappa, R, T, Rs, Ts, f, r = evaluate(scene, mu, kappa, g, gamma, settings.photons)
+    evaluations += 1
     if not np.isfinite(f):
         status = "failed: non-finite objective"
     unc = linearized_uncertainty(scene, mu, kappa, g, gamma, settings.photons)
