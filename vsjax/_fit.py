@@ -229,9 +229,55 @@ def _profiled_points(scene, gamma, photons, thetas):
     return r, kappa, jnp.sum(r * r, axis=1)
 
 
+# central-difference step of the Jacobian in log mu and atanh g: the weakest
+# direction moves R and T by only ~0.3 percent per percent, so a narrow
+# difference would be dominated by the jitter of the common-random-number
+# surface (which inflates the Jacobian and understates the uncertainty); R and
+# T are smooth enough in log mu and atanh g for 10 percent
+UNCERTAINTY_STEP = 0.1
+_KAPPA_STEP = 0.05  # in logit kappa; exact up to rounding (the same counts)
+
+
+@eqx.filter_jit
+def _linearize(scene, gamma, photons, theta, kappa, profile: bool):
+    """At theta = (log mu, atanh g): kappa (profiled from the walks there, or the
+    given one), (R, T, R_stderr, T_stderr), and the Jacobian (2C, 3) of R/R_E,
+    T/T_E in (log mu, logit kappa, atanh g) at that kappa: central differences
+    of `UNCERTAINTY_STEP` (4 more walks), exact differences in kappa."""
+    mu, _, g = _params(theta, "profile")
+    tally = scene_tally(scene, mu, g, gamma, photons)
+    if profile:
+        kappa, _ = profile_kappa(scene, tally)
+    E = jnp.concatenate([scene.R_E, scene.T_E])
+    rel = lambda v: jnp.concatenate([v[0], v[1]]).astype(E.dtype) / E
+    centre = model_values(scene, tally, kappa)
+    z = jnp.log(kappa) - jnp.log1p(-kappa)
+    at_z = lambda dz: rel(model_values(scene, tally, 1 / (1 + jnp.exp(-(z + dz)))))
+    h = UNCERTAINTY_STEP
+    pts = theta[None, :] + h * jnp.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]], theta.dtype)
+
+    def side(t):
+        m, _, gg = _params(t, "profile")
+        return rel(model_values(scene, scene_tally(scene, m, gg, gamma, photons), kappa))
+
+    v = jax.lax.map(side, pts)
+    J = jnp.stack([(v[0] - v[2]) / (2 * h), (at_z(_KAPPA_STEP) - at_z(-_KAPPA_STEP)) / (2 * _KAPPA_STEP), (v[1] - v[3]) / (2 * h)], axis=1)
+    return kappa, centre, J
+
+
+def _linearized(scene, gamma, photons, theta, kappa=None):
+    out = _linearize(
+        scene, jnp.asarray(gamma, float), jnp.asarray(photons, jnp.int32), jnp.asarray(theta, float),
+        jnp.asarray(0.5 if kappa is None else kappa), kappa is None,
+    )
+    kappa, centre, J = jax.tree_util.tree_map(lambda x: np.asarray(x, float), out)
+    return float(kappa), tuple(centre), J
+
+
 def _gauss_newton(scene, gamma, photons, theta, settings, max_iterations=10):
     """Gauss-Newton on the residual vector over (log mu, atanh g), kappa
-    profiled, with a secant Jacobian from forward differences of `FD_STEP`.
+    profiled, with a secant Jacobian from forward differences of `FD_STEP`
+    recomputed at every iterate (the wide first stage, far from the optimum).
 
     NOTE: the walks are not differentiable in mu and g (their counts are
     integers), and with common random numbers they are smooth only on scales
@@ -259,12 +305,71 @@ def _gauss_newton(scene, gamma, photons, theta, settings, max_iterations=10):
             if stale >= 2:
                 return best[1], best[0], evaluations, True
         J = (r[1:] - r[0]).T / FD_STEP  # (2C, 2)
-        step, *_ = np.linalg.lstsq(J, -r[0], rcond=None)
-        step = step * min(1.0, _MAX_STEP / max(np.max(np.abs(step)), 1e-300))
+        step = _limited(np.linalg.lstsq(J, -r[0], rcond=None)[0])
         if np.max(np.abs(step)) < settings.rtol:
             return best[1], best[0], evaluations, True
         theta = theta + step
     return best[1], best[0], evaluations, False
+
+
+def _limited(step):
+    return step * min(1.0, _MAX_STEP / max(np.max(np.abs(step)), 1e-300))
+
+
+# the chord stage recomputes its Jacobian once an iterate is this far (in log
+# mu or atanh g) from where it was computed
+_RELINEARIZE = 0.15
+
+
+def _chord(scene, gamma, photons, theta, settings, max_iterations=10):
+    """The final stage, near the optimum: the Jacobian of `_linearize` (5 walks)
+    at the start, then chord iterations (1 walk each) with that Jacobian, which
+    is recomputed only if the iterates move `_RELINEARIZE` away.  The same
+    Jacobian gives the linearized uncertainty, so the final point costs nothing
+    more.  Stops as `_gauss_newton` does.  Returns (theta, values, (theta_J, J),
+    evaluations, converged) with values = (kappa, R, T, R_stderr, T_stderr, Phi,
+    residuals) at theta."""
+    sqrt_w = np.sqrt(np.tile(np.asarray(scene.weight, float), 2))
+    E = np.concatenate([np.asarray(scene.R_E, float), np.asarray(scene.T_E, float)])
+
+    def linearized(t):
+        kappa, (R, T, Rs, Ts), J = _linearized(scene, gamma, photons, t)
+        r = sqrt_w * (np.concatenate([R, T]) / E - 1)
+        return (kappa, R, T, Rs, Ts, float(r @ r), r), (t, J)
+
+    values, lin = linearized(theta)
+    evaluations, best, stale, converged = 5, (values[5], theta, values), 0, False
+    for _ in range(max_iterations):
+        A = sqrt_w[:, None] * lin[1]
+        step = np.linalg.lstsq(A, -values[6], rcond=None)[0]
+        # stop once the step's predicted decrease of Phi, |A step|^2, is below
+        # what the model's MC noise alone makes of a difference of Phi between
+        # two points (decorrelated walks: 2 sqrt(2 sum r_i^2 s_i^2)): along the
+        # valley the data pin least, further steps would chase noise
+        s_r = sqrt_w * np.concatenate([values[3], values[4]]) / E
+        noise = 2 * math.sqrt(2 * float(np.sum((values[6] * s_r) ** 2)))
+        predicted = float(np.sum((A @ step) ** 2))
+        if predicted < max(noise, settings.rtol * values[5]) or np.max(np.abs(step[[0, 2]])) < settings.rtol:
+            converged = True
+            break
+        theta = theta + _limited(step[[0, 2]])
+        if np.max(np.abs(theta - lin[0])) > _RELINEARIZE:
+            values, lin = linearized(theta)
+            evaluations += 5
+        else:
+            mu, _, g = _params(jnp.asarray(theta), "profile")
+            values = evaluate(scene, float(mu), None, float(g), gamma, photons)
+            evaluations += 1
+        if values[5] < best[0] * (1 - settings.rtol):
+            best, stale = (values[5], theta, values), 0
+        else:
+            stale += 1
+            if values[5] < best[0]:
+                best = (values[5], theta, values)
+            if stale >= 2:
+                converged = True
+                break
+    return best[1], best[2], lin, evaluations, converged
 
 
 _MAX_STEP = 0.3  # a trust region: at most a factor e^0.3 in mu per iteration
@@ -277,11 +382,15 @@ def sized(scene: Scene, photons: int) -> Scene:
     return eqx.tree_at(lambda s: s.config.n_photons, scene, int(photons))
 
 
-def fit_wavelength(scene: Scene, gamma: float, start: dict | None = None, settings: FitSettings = FitSettings()) -> PointFit:
+def fit_wavelength(
+    scene: Scene, gamma: float, start: dict | None = None, settings: FitSettings = FitSettings(), warm: bool = False,
+) -> PointFit:
     """Fit (mu, kappa, g) at fixed `gamma` (see the module docstring).
 
     **Arguments:** a `Scene` (`_objective.build_scene`), Gamma, a start
-    {mu, kappa, g} (default `DEFAULT_START`), the settings.
+    {mu, kappa, g} (default `DEFAULT_START`), the settings; `warm`: the start is
+    close (a neighbouring wavelength's or Gamma's optimum), so Gauss-Newton
+    skips its wide first stage.
     """
     check_range("gamma", gamma, 0, low_open=True)
     t0 = time.perf_counter()
@@ -290,13 +399,14 @@ def fit_wavelength(scene: Scene, gamma: float, start: dict | None = None, settin
     theta = _to_theta(start["mu"], start["kappa"], start["g"], m)
     stages, evaluations, status = [], 0, "converged"
     if m == "gauss-newton":
-        for photons in (settings.photons_start, settings.photons):
+        if not warm:
+            photons = settings.photons_start
             theta, f, ev, ok = _gauss_newton(sized(scene, photons), gamma, photons, theta, settings)
             evaluations += ev
             stages.append(dict(photons=photons, phi=f, evaluations=ev, ok=ok))
-        if not ok:
-            status = "max_iterations"
-        return _finish(scene, gamma, theta, m, settings, status, evaluations, stages, t0)
+        theta, values, lin, ev, ok = _chord(scene, gamma, settings.photons, theta, settings)
+        stages.append(dict(photons=settings.photons, phi=values[5], evaluations=ev, ok=ok, jacobian_at=lin[0].tolist()))
+        return _finish(scene, gamma, theta, values, lin, settings, "converged" if ok else "max_iterations", evaluations + ev, stages, t0)
     plan = [(settings.photons_start, settings.step_start), (settings.photons, settings.step_final)]
     best_f = math.inf
     for (photons, step), rtol in zip(plan, (10 * settings.rtol, settings.rtol)):
@@ -317,59 +427,20 @@ def fit_wavelength(scene: Scene, gamma: float, start: dict | None = None, settin
     else:
         if settings.restarts:
             status = "max_restarts"
-    return _finish(scene, gamma, theta, m, settings, status, evaluations, stages, t0)
+    # the final values and the Jacobian at the optimum (kappa profiled for the
+    # 2-D method, the simplex's kappa for the 3-D one)
+    mu, kappa, g = (None if v is None else float(v) for v in _params(jnp.asarray(theta), m))
+    theta2 = np.array([math.log(mu), math.atanh(g)])
+    kappa, (R, T, Rs, Ts), J = _linearized(scene, gamma, settings.photons, theta2, kappa)
+    f, r = (np.asarray(x, float) for x in (phi(scene, R, T), residuals(scene, R, T)))
+    values = (kappa, R, T, Rs, Ts, float(f), r)
+    return _finish(scene, gamma, theta2, values, (theta2, J), settings, status, evaluations + 5, stages, t0)
 
 
-# central-difference step behind the linearized uncertainty, in log mu and
-# atanh g: the weakest direction moves R and T by only ~0.3 percent per percent,
-# so a narrow difference would be dominated by the jitter of the
-# common-random-number surface (which inflates the Jacobian and understates
-# the uncertainty); R and T are smooth enough in log mu and atanh g for 10 percent
-UNCERTAINTY_STEP = 0.1
-
-
-@eqx.filter_jit
-def _values_at(scene, gamma, photons, points, kappa):
-    """(R, T, R_stderr, T_stderr) at several (log mu, atanh g), one kappa."""
-
-    def one(theta):
-        mu, _, g = _params(theta, "profile")
-        return model_values(scene, scene_tally(scene, mu, g, gamma, photons), kappa)
-
-    return jax.lax.map(one, points)
-
-
-@eqx.filter_jit
-def _kappa_slope(scene, gamma, photons, theta, kappa, h):
-    """d(R, T)/d logit(kappa) at fixed walks (exact in kappa: the same counts)."""
-    mu, _, g = _params(theta, "profile")
-    tally = scene_tally(scene, mu, g, gamma, photons)
-    z = jnp.log(kappa) - jnp.log1p(-kappa)
-    up = model_values(scene, tally, 1 / (1 + jnp.exp(-(z + h))))
-    down = model_values(scene, tally, 1 / (1 + jnp.exp(-(z - h))))
-    return (up[0] - down[0]) / (2 * h), (up[1] - down[1]) / (2 * h)
-
-
-def linearized_uncertainty(scene: Scene, mu, kappa, g, gamma, photons) -> dict:
-    """Standard deviations of (mu, kappa, g, mean cosine) from the Jacobian of
-    the relative residuals and sigma_i^2 = (data's relative uncertainty)^2 +
-    (model's relative MC standard error)^2: cov = (J^T S^-1 J)^-1.  Also the part
-    due to the model's MC noise alone (`*_mc`) and the direction in (log mu,
-    logit kappa, atanh g) the data pin least (`weakest`, `weakest_sigma`).
-    Central differences of `UNCERTAINTY_STEP` in log mu and atanh g (4 walks),
-    exact differences in kappa.  A linearisation: the posterior sampler gives
-    the real thing."""
-    kappa = min(max(kappa, 1e-7), 1 - 1e-7)
-    h = UNCERTAINTY_STEP
-    theta = np.array([math.log(mu), math.atanh(g)])
-    pts = np.vstack([theta, theta + h * np.eye(2), theta - h * np.eye(2)])
-    g_, p_, k_ = jnp.asarray(gamma, float), jnp.asarray(photons, jnp.int32), jnp.asarray(kappa)
-    R, T, Rs, Ts = (np.asarray(x, float) for x in _values_at(scene, g_, p_, jnp.asarray(pts), k_))
-    dR, dT = (np.asarray(x, float) for x in _kappa_slope(scene, g_, p_, jnp.asarray(theta), k_, 0.05))
-    E = np.concatenate([np.asarray(scene.R_E, float), np.asarray(scene.T_E, float)])
-    model = np.concatenate([R, T], axis=1) / E  # (5, 2C)
-    mc = np.concatenate([Rs[0], Ts[0]]) / E
-    J = np.stack([(model[1] - model[3]) / (2 * h), np.concatenate([dR, dT]) / E, (model[2] - model[4]) / (2 * h)], axis=1)
+def _uncertainty(scene: Scene, J, mc, mu, kappa, g, gamma) -> dict:
+    """Standard deviations from the Jacobian J (2C, 3) of R/R_E, T/T_E in (log mu,
+    logit kappa, atanh g) and the model's relative MC standard errors `mc`
+    (see `linearized_uncertainty`)."""
     dmc = float(jax.grad(lambda x: ghg_mean_cosine(x, jnp.asarray(float(gamma))))(jnp.asarray(float(g))))
     out = {}
     for tag, var in (("", np.asarray(scene.rel_uncertainty, float) ** 2 + mc**2), ("_mc", mc**2)):
@@ -390,15 +461,31 @@ def linearized_uncertainty(scene: Scene, mu, kappa, g, gamma, photons) -> dict:
     return {k: (float(v) if not isinstance(v, list) else v) for k, v in out.items()}
 
 
-def _finish(scene, gamma, theta, m, settings, status, evaluations, stages, t0) -> PointFit:
-    # kappa None (the 2-D methods): profiled from the final walks
-    mu, kappa, g = (None if v is None else float(v) for v in _params(jnp.asarray(theta), m))
-    kappa, R, T, Rs, Ts, f, r = evaluate(scene, mu, kappa, g, gamma, settings.photons)
-    evaluations += 1
+def linearized_uncertainty(scene: Scene, mu, kappa, g, gamma, photons) -> dict:
+    """Standard deviations of (mu, kappa, g, mean cosine) from the Jacobian of
+    the relative residuals and sigma_i^2 = (data's relative uncertainty)^2 +
+    (model's relative MC standard error)^2: cov = (J^T S^-1 J)^-1.  Also the part
+    due to the model's MC noise alone (`*_mc`) and the direction in (log mu,
+    logit kappa, atanh g) the data pin least (`weakest`, `weakest_sigma`).
+    The Jacobian of `_linearize` (5 walks).  A linearisation: the posterior
+    sampler gives the real thing."""
+    kappa = min(max(kappa, 1e-7), 1 - 1e-7)
+    theta = np.array([math.log(mu), math.atanh(g)])
+    _, (R, T, Rs, Ts), J = _linearized(scene, gamma, photons, theta, kappa)
+    E = np.concatenate([np.asarray(scene.R_E, float), np.asarray(scene.T_E, float)])
+    return _uncertainty(scene, J, np.concatenate([Rs, Ts]) / E, mu, kappa, g, gamma)
+
+
+def _finish(scene, gamma, theta, values, lin, settings, status, evaluations, stages, t0) -> PointFit:
+    """The PointFit at theta = (log mu, atanh g) from its values (kappa, R, T,
+    R_stderr, T_stderr, Phi, residuals) and a Jacobian (theta_J, J) computed at
+    or near it (the chord stage's: at most `_RELINEARIZE` away)."""
+    kappa, R, T, Rs, Ts, f, r = values
+    mu, g = math.exp(theta[0]), float(np.clip(math.tanh(theta[1]), -G_MAX, G_MAX))
     if not np.isfinite(f):
         status = "failed: non-finite objective"
-    unc = linearized_uncertainty(scene, mu, kappa, g, gamma, settings.photons)
-    evaluations += 5
+    E = np.concatenate([np.asarray(scene.R_E, float), np.asarray(scene.T_E, float)])
+    unc = _uncertainty(scene, lin[1], np.concatenate([Rs, Ts]) / E, mu, kappa, g, gamma)
     return PointFit(
         mu=mu, kappa=kappa, g=g, gamma=float(gamma), mean_cosine=float(ghg_mean_cosine(jnp.asarray(g), jnp.asarray(float(gamma)))),
         phi=f, status=status, evaluations=evaluations, wall_s=time.perf_counter() - t0,

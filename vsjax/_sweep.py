@@ -128,8 +128,10 @@ def _interval_from_parabola(grid, chi2):
     return float(best), (float(lo), float(hi)), True, "chi^2 parabola, interval where it rises by 1"
 
 
-def search_gamma(ds, wl, scene_for, start, settings: FitSettings, n, front, back, grid=GAMMA_GRID, progress=None):
-    """Gamma at wavelength `wl` (see the module docstring); returns (GammaSearch, fits)."""
+def search_gamma(ds, wl, scene_for, start, settings: FitSettings, n, front, back, grid=GAMMA_GRID, progress=None, warm=False):
+    """Gamma at wavelength `wl` (see the module docstring); returns (GammaSearch,
+    fits).  `warm`: `start` is a neighbour's optimum (every later Gamma is
+    warm-started from the previous one anyway)."""
     thinnest = str(ds["plate"].values[int(np.argmin(ds["thickness_mm"].values))])
     fits, chi2, points = [], [], 0
     cur = dict(start)
@@ -137,7 +139,7 @@ def search_gamma(ds, wl, scene_for, start, settings: FitSettings, n, front, back
         if fits:  # keep the previous mean cosine: the direction R and T barely feel
             mc = fits[-1].mean_cosine
             cur = dict(mu=fits[-1].mu, kappa=fits[-1].kappa, g=float(ghg_g_for_mean_cosine(jnp.asarray(mc), jnp.asarray(gamma))))
-        fit = fit_wavelength(scene_for(gamma), gamma, cur, settings)
+        fit = fit_wavelength(scene_for(gamma), gamma, cur, settings, warm=warm or bool(fits))
         c, points = btdf_chi2(ds, thinnest, wl, fit, n, settings, front, back)
         fits.append(fit)
         chi2.append(c)
@@ -345,6 +347,7 @@ def fit_dataset(
             warm = base if neighbour is None else dict(mu=neighbour.mu, kappa=neighbour.kappa, g=neighbour.g)
             gs, _ = search_gamma(
                 ds, w, lambda gm: scene_at(w, gm), warm, settings, n_w, front, back, gamma_grid, progress,
+                warm=neighbour is not None,
             )
             if not per_wavelength_gamma:
                 gamma_search = gs
@@ -359,7 +362,7 @@ def fit_dataset(
             starts = starts[: max(central_starts, 1)]
         else:
             starts = [dict(mu=neighbour.mu, kappa=neighbour.kappa, g=neighbour.g)]
-        fits = [fit_wavelength(scene, g_here, s, settings) for s in starts]
+        fits = [fit_wavelength(scene, g_here, s, settings, warm=neighbour is not None) for s in starts]
         if neighbour is not None and fits[0].phi > SUSPICIOUS * max(neighbour.phi, 1e-12):
             fits.append(fit_wavelength(scene, g_here, base, settings))
         fit, meta["choice"] = _choose(fits, neighbour)

@@ -87,8 +87,8 @@ MEASURED_FRONT, MEASURED_BACK = 4, 5
 # general rotation divides by sqrt(1 - nu^2)
 _NU_POLE = 0.99999
 
-_NARROWING = 16  # each tail phase has 1/16 of the lanes of the one before
-_MIN_LANES = 256
+_NARROWING = 4  # each tail phase has 1/4 of the lanes of the one before
+_MIN_LANES = 32
 
 
 class AngularGrid(eqx.Module):
