@@ -25,7 +25,7 @@ import xarray as xr
 
 import vsjax
 from vsjax._dataset import read_dataset, validate, write_csv, write_netcdf
-from vsjax._synth import Noise, PAPER_PLATES, default_goniometer, face_spec, pmma_like_truth, synthesize
+from vsjax._synth import Noise, PAPER_PLATES, add_noise, default_goniometer, face_spec, pmma_like_truth, synthesize
 
 # a noisy virtual sample may have R + T above 1 by more than the declared accuracy
 pytestmark = pytest.mark.filterwarnings("ignore:.*exceeds 1 by more than:vsjax._dataset.DataWarning")
@@ -352,6 +352,19 @@ def test_noise_same_mc_seed_same_walks(relative, scaled, clean):
         for q in ("R", "T", "BRDF", "BTDF"):
             assert np.array_equal(np.isnan(ds[q].values), np.isnan(clean[q].values))
     assert json.loads(relative.attrs["noise"]) == dict(rel=0.08, scale_max=0.0, smoothing=1, seed=12)
+
+
+@pytest.mark.parametrize("fixture", ["relative", "scaled", "smoothed"])
+def test_add_noise_is_synthesize_with_noise(fixture, clean, request):
+    """Noise added afterwards is bitwise the noise synthesize adds (same draws),
+    and a noisy dataset is refused."""
+    noisy = request.getfixturevalue(fixture)
+    again = add_noise(clean, Noise(**json.loads(noisy.attrs["noise"])))
+    for q in ("R", "T", "BRDF", "BTDF"):
+        assert same_bits(again[q].values, noisy[q].values), q
+    assert again.attrs["noise"] == noisy.attrs["noise"]
+    with pytest.raises(ValueError, match="already has noise"):
+        add_noise(noisy, Noise(rel=0.01))
 
 
 # ----------------------------------------------------------------------------- the dataset

@@ -230,20 +230,22 @@ def _profiled_points(scene, gamma, photons, thetas):
 
 
 # central-difference step of the Jacobian in log mu and atanh g: the weakest
-# direction moves R and T by only ~0.3 percent per percent, so a narrow
-# difference would be dominated by the jitter of the common-random-number
-# surface (which inflates the Jacobian and understates the uncertainty); R and
-# T are smooth enough in log mu and atanh g for 10 percent
-UNCERTAINTY_STEP = 0.1
+# direction moves R and T by only ~0.05 percent per percent on the paper's
+# plates, so a narrow difference would be dominated by the jitter of the
+# common-random-number surface (see `_uncertainty`); R and T are smooth enough
+# in log mu and atanh g for 20 percent
+UNCERTAINTY_STEP = 0.2
 _KAPPA_STEP = 0.05  # in logit kappa; exact up to rounding (the same counts)
 
 
 @eqx.filter_jit
 def _linearize(scene, gamma, photons, theta, kappa, profile: bool):
     """At theta = (log mu, atanh g): kappa (profiled from the walks there, or the
-    given one), (R, T, R_stderr, T_stderr), and the Jacobian (2C, 3) of R/R_E,
-    T/T_E in (log mu, logit kappa, atanh g) at that kappa: central differences
-    of `UNCERTAINTY_STEP` (4 more walks), exact differences in kappa."""
+    given one), (R, T, R_stderr, T_stderr), and two independent estimates of
+    the Jacobian (2C, 3) of R/R_E, T/T_E in (log mu, logit kappa, atanh g) at
+    that kappa: central differences of `UNCERTAINTY_STEP` from half the photons
+    each, with two different keys (so the four side walks cost two full ones),
+    and exact differences in kappa."""
     mu, _, g = _params(theta, "profile")
     tally = scene_tally(scene, mu, g, gamma, photons)
     if profile:
@@ -253,16 +255,21 @@ def _linearize(scene, gamma, photons, theta, kappa, profile: bool):
     centre = model_values(scene, tally, kappa)
     z = jnp.log(kappa) - jnp.log1p(-kappa)
     at_z = lambda dz: rel(model_values(scene, tally, 1 / (1 + jnp.exp(-(z + dz)))))
+    dk = (at_z(_KAPPA_STEP) - at_z(-_KAPPA_STEP)) / (2 * _KAPPA_STEP)
     h = UNCERTAINTY_STEP
     pts = theta[None, :] + h * jnp.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]], theta.dtype)
+    half = jnp.maximum(photons // 2, 1)
 
-    def side(t):
-        m, _, gg = _params(t, "profile")
-        return rel(model_values(scene, scene_tally(scene, m, gg, gamma, photons), kappa))
+    def jacobian(sc):
+        def side(t):
+            m, _, gg = _params(t, "profile")
+            return rel(model_values(sc, scene_tally(sc, m, gg, gamma, half), kappa))
 
-    v = jax.lax.map(side, pts)
-    J = jnp.stack([(v[0] - v[2]) / (2 * h), (at_z(_KAPPA_STEP) - at_z(-_KAPPA_STEP)) / (2 * _KAPPA_STEP), (v[1] - v[3]) / (2 * h)], axis=1)
-    return kappa, centre, J
+        v = jax.lax.map(side, pts)
+        return jnp.stack([(v[0] - v[2]) / (2 * h), dk, (v[1] - v[3]) / (2 * h)], axis=1)
+
+    other = eqx.tree_at(lambda s: s.key, scene, jax.random.fold_in(scene.key, 1))
+    return kappa, centre, jacobian(scene), jacobian(other)
 
 
 def _linearized(scene, gamma, photons, theta, kappa=None):
@@ -270,8 +277,8 @@ def _linearized(scene, gamma, photons, theta, kappa=None):
         scene, jnp.asarray(gamma, float), jnp.asarray(photons, jnp.int32), jnp.asarray(theta, float),
         jnp.asarray(0.5 if kappa is None else kappa), kappa is None,
     )
-    kappa, centre, J = jax.tree_util.tree_map(lambda x: np.asarray(x, float), out)
-    return float(kappa), tuple(centre), J
+    kappa, centre, Ja, Jb = jax.tree_util.tree_map(lambda x: np.asarray(x, float), out)
+    return float(kappa), tuple(centre), (Ja, Jb)
 
 
 def _gauss_newton(scene, gamma, photons, theta, settings, max_iterations=10):
@@ -316,62 +323,6 @@ def _limited(step):
     return step * min(1.0, _MAX_STEP / max(np.max(np.abs(step)), 1e-300))
 
 
-# the chord stage recomputes its Jacobian once an iterate is this far (in log
-# mu or atanh g) from where it was computed
-_RELINEARIZE = 0.15
-
-
-def _chord(scene, gamma, photons, theta, settings, max_iterations=10):
-    """The final stage, near the optimum: the Jacobian of `_linearize` (5 walks)
-    at the start, then chord iterations (1 walk each) with that Jacobian, which
-    is recomputed only if the iterates move `_RELINEARIZE` away.  The same
-    Jacobian gives the linearized uncertainty, so the final point costs nothing
-    more.  Stops as `_gauss_newton` does.  Returns (theta, values, (theta_J, J),
-    evaluations, converged) with values = (kappa, R, T, R_stderr, T_stderr, Phi,
-    residuals) at theta."""
-    sqrt_w = np.sqrt(np.tile(np.asarray(scene.weight, float), 2))
-    E = np.concatenate([np.asarray(scene.R_E, float), np.asarray(scene.T_E, float)])
-
-    def linearized(t):
-        kappa, (R, T, Rs, Ts), J = _linearized(scene, gamma, photons, t)
-        r = sqrt_w * (np.concatenate([R, T]) / E - 1)
-        return (kappa, R, T, Rs, Ts, float(r @ r), r), (t, J)
-
-    values, lin = linearized(theta)
-    evaluations, best, stale, converged = 5, (values[5], theta, values), 0, False
-    for _ in range(max_iterations):
-        A = sqrt_w[:, None] * lin[1]
-        step = np.linalg.lstsq(A, -values[6], rcond=None)[0]
-        # stop once the step's predicted decrease of Phi, |A step|^2, is below
-        # what the model's MC noise alone makes of a difference of Phi between
-        # two points (decorrelated walks: 2 sqrt(2 sum r_i^2 s_i^2)): along the
-        # valley the data pin least, further steps would chase noise
-        s_r = sqrt_w * np.concatenate([values[3], values[4]]) / E
-        noise = 2 * math.sqrt(2 * float(np.sum((values[6] * s_r) ** 2)))
-        predicted = float(np.sum((A @ step) ** 2))
-        if predicted < max(noise, settings.rtol * values[5]) or np.max(np.abs(step[[0, 2]])) < settings.rtol:
-            converged = True
-            break
-        theta = theta + _limited(step[[0, 2]])
-        if np.max(np.abs(theta - lin[0])) > _RELINEARIZE:
-            values, lin = linearized(theta)
-            evaluations += 5
-        else:
-            mu, _, g = _params(jnp.asarray(theta), "profile")
-            values = evaluate(scene, float(mu), None, float(g), gamma, photons)
-            evaluations += 1
-        if values[5] < best[0] * (1 - settings.rtol):
-            best, stale = (values[5], theta, values), 0
-        else:
-            stale += 1
-            if values[5] < best[0]:
-                best = (values[5], theta, values)
-            if stale >= 2:
-                converged = True
-                break
-    return best[1], best[2], lin, evaluations, converged
-
-
 _MAX_STEP = 0.3  # a trust region: at most a factor e^0.3 in mu per iteration
 
 
@@ -399,14 +350,27 @@ def fit_wavelength(
     theta = _to_theta(start["mu"], start["kappa"], start["g"], m)
     stages, evaluations, status = [], 0, "converged"
     if m == "gauss-newton":
-        if not warm:
-            photons = settings.photons_start
+        for photons in (settings.photons,) if warm else (settings.photons_start, settings.photons):
             theta, f, ev, ok = _gauss_newton(sized(scene, photons), gamma, photons, theta, settings)
             evaluations += ev
             stages.append(dict(photons=photons, phi=f, evaluations=ev, ok=ok))
-        theta, values, lin, ev, ok = _chord(scene, gamma, settings.photons, theta, settings)
-        stages.append(dict(photons=settings.photons, phi=values[5], evaluations=ev, ok=ok, jacobian_at=lin[0].tolist()))
-        return _finish(scene, gamma, theta, values, lin, settings, "converged" if ok else "max_iterations", evaluations + ev, stages, t0)
+        status = "converged" if ok else "max_iterations"
+    else:
+        theta, status, evaluations = _simplex_stages(scene, gamma, theta, settings, stages)
+    # the final values and the Jacobian at the optimum (kappa profiled for the
+    # 2-D methods, the simplex's kappa for the 3-D one)
+    mu, kappa, g = (None if v is None else float(v) for v in _params(jnp.asarray(theta), m))
+    theta2 = np.array([math.log(mu), math.atanh(g)])
+    kappa, (R, T, Rs, Ts), J = _linearized(scene, gamma, settings.photons, theta2, kappa)
+    f, r = (np.asarray(x, float) for x in (phi(scene, R, T), residuals(scene, R, T)))
+    values = (kappa, R, T, Rs, Ts, float(f), r)
+    return _finish(scene, gamma, theta2, values, J, status, evaluations + 5, stages, t0)
+
+
+def _simplex_stages(scene, gamma, theta, settings, stages):
+    """Nelder-Mead: a wide simplex with few photons, a narrow one with all, then
+    restarts (see the module docstring).  Returns (theta, status, evaluations)."""
+    status, evaluations = "converged", 0
     plan = [(settings.photons_start, settings.step_start), (settings.photons, settings.step_final)]
     best_f = math.inf
     for (photons, step), rtol in zip(plan, (10 * settings.rtol, settings.rtol)):
@@ -427,38 +391,44 @@ def fit_wavelength(
     else:
         if settings.restarts:
             status = "max_restarts"
-    # the final values and the Jacobian at the optimum (kappa profiled for the
-    # 2-D method, the simplex's kappa for the 3-D one)
-    mu, kappa, g = (None if v is None else float(v) for v in _params(jnp.asarray(theta), m))
-    theta2 = np.array([math.log(mu), math.atanh(g)])
-    kappa, (R, T, Rs, Ts), J = _linearized(scene, gamma, settings.photons, theta2, kappa)
-    f, r = (np.asarray(x, float) for x in (phi(scene, R, T), residuals(scene, R, T)))
-    values = (kappa, R, T, Rs, Ts, float(f), r)
-    return _finish(scene, gamma, theta2, values, (theta2, J), settings, status, evaluations + 5, stages, t0)
+    return theta, status, evaluations
+
+
+# the largest standard deviation reported along any direction, in the
+# unconstrained coordinates (a factor e in mu): beyond, "not determined"
+_SIGMA_CAP = 1.0
 
 
 def _uncertainty(scene: Scene, J, mc, mu, kappa, g, gamma) -> dict:
-    """Standard deviations from the Jacobian J (2C, 3) of R/R_E, T/T_E in (log mu,
-    logit kappa, atanh g) and the model's relative MC standard errors `mc`
-    (see `linearized_uncertainty`)."""
+    """Standard deviations from two independent estimates J = (Ja, Jb) of the
+    Jacobian (2C, 3) of R/R_E, T/T_E in (log mu, logit kappa, atanh g) and the
+    model's relative MC standard errors `mc` (see `linearized_uncertainty`).
+
+    NOTE: the mu and g columns are differences of walks that do not share all
+    photons' fates, so each entry carries MC noise.  Along the direction the
+    data pin least that noise is larger than the signal at the standard preset,
+    and J^T S^-1 J from one estimate would be inflated by it (measured: the MC
+    part of the sigma understated 3-7x).  The cross product Ja^T S^-1 Jb of two
+    independent estimates has no such bias.  A direction whose information is
+    below 1 / _SIGMA_CAP^2 is reported at that cap and flagged."""
+    Ja, Jb = J
     dmc = float(jax.grad(lambda x: ghg_mean_cosine(x, jnp.asarray(float(gamma))))(jnp.asarray(float(g))))
     out = {}
     for tag, var in (("", np.asarray(scene.rel_uncertainty, float) ** 2 + mc**2), ("_mc", mc**2)):
-        F = J.T @ (J / var[:, None])  # (3, 3) in (log mu, logit kappa, atanh g)
-        try:
-            cov = np.linalg.inv(F)
-        except np.linalg.LinAlgError:
-            cov = np.full((3, 3), np.inf)
-        s = np.sqrt(np.maximum(np.diag(cov), 0))
+        F = Ja.T @ (Jb / var[:, None])
+        w, v = np.linalg.eigh(0.5 * (F + F.T))
+        floor = 1 / _SIGMA_CAP**2
+        cov = (v / np.maximum(w, floor)) @ v.T  # (3, 3) in (log mu, logit kappa, atanh g)
+        s = np.sqrt(np.diag(cov))
         out[f"mu{tag}"] = mu * s[0]
         out[f"kappa{tag}"] = kappa * (1 - kappa) * s[1]
         out[f"g{tag}"] = (1 - g * g) * s[2]
         out[f"mean_cosine{tag}"] = abs(dmc) * (1 - g * g) * s[2]
         if not tag:
-            w, v = np.linalg.eigh(F)
             out["weakest"] = [float(x) for x in v[:, 0] * np.sign(v[np.argmax(np.abs(v[:, 0])), 0])]
-            out["weakest_sigma"] = float(1 / math.sqrt(max(w[0], 1e-300)))
-    return {k: (float(v) if not isinstance(v, list) else v) for k, v in out.items()}
+            out["weakest_sigma"] = float(1 / math.sqrt(max(w[0], floor)))
+            out["determined"] = bool(w[0] > floor)
+    return {k: (float(v) if not isinstance(v, (list, bool)) else v) for k, v in out.items()}
 
 
 def linearized_uncertainty(scene: Scene, mu, kappa, g, gamma, photons) -> dict:
@@ -476,16 +446,15 @@ def linearized_uncertainty(scene: Scene, mu, kappa, g, gamma, photons) -> dict:
     return _uncertainty(scene, J, np.concatenate([Rs, Ts]) / E, mu, kappa, g, gamma)
 
 
-def _finish(scene, gamma, theta, values, lin, settings, status, evaluations, stages, t0) -> PointFit:
+def _finish(scene, gamma, theta, values, J, status, evaluations, stages, t0) -> PointFit:
     """The PointFit at theta = (log mu, atanh g) from its values (kappa, R, T,
-    R_stderr, T_stderr, Phi, residuals) and a Jacobian (theta_J, J) computed at
-    or near it (the chord stage's: at most `_RELINEARIZE` away)."""
+    R_stderr, T_stderr, Phi, residuals) and the Jacobian there (`_linearize`)."""
     kappa, R, T, Rs, Ts, f, r = values
     mu, g = math.exp(theta[0]), float(np.clip(math.tanh(theta[1]), -G_MAX, G_MAX))
     if not np.isfinite(f):
         status = "failed: non-finite objective"
     E = np.concatenate([np.asarray(scene.R_E, float), np.asarray(scene.T_E, float)])
-    unc = _uncertainty(scene, lin[1], np.concatenate([Rs, Ts]) / E, mu, kappa, g, gamma)
+    unc = _uncertainty(scene, J, np.concatenate([Rs, Ts]) / E, mu, kappa, g, gamma)
     return PointFit(
         mu=mu, kappa=kappa, g=g, gamma=float(gamma), mean_cosine=float(ghg_mean_cosine(jnp.asarray(g), jnp.asarray(float(gamma)))),
         phi=f, status=status, evaluations=evaluations, wall_s=time.perf_counter() - t0,

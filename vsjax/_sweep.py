@@ -107,25 +107,36 @@ def btdf_chi2(ds, plate, wl, fit: PointFit, n, settings: FitSettings, front, bac
     return float(np.sum((s * fT - fE) ** 2 / sigma2)), int(rings.sum())
 
 
-def _interval_from_parabola(grid, chi2):
-    g, c = np.asarray(grid, float), np.asarray(chi2, float)
+def _interval_from_parabola(grid, chi2, dof: int | None = None):
+    """(Gamma, interval, determined, note) from chi^2 on a Gamma grid: the
+    parabola through the lowest point and its two neighbours (chi^2 is not a
+    parabola over the whole range: it climbs steeply towards small Gamma), the
+    interval where it rises by 1, or by chi2_min / dof when the fit is worse
+    than its errors say (the Birge ratio: the errors are scaled to match)."""
+    order = np.argsort(np.asarray(grid, float))
+    g, c = np.asarray(grid, float)[order], np.asarray(chi2, float)[order]
     lo_end, hi_end = float(g[0]), float(g[-1])
     if g.size < 3:
         return float(g[np.argmin(c)]), (lo_end, hi_end), False, "fewer than 3 Gamma values"
-    a, b, c0 = np.polyfit(g, c, 2)
+    i = min(max(int(np.argmin(c)), 1), g.size - 2)
+    a, b, _ = np.polyfit(g[i - 1:i + 2], c[i - 1:i + 2], 2)
     if not a > 0:
         return float(g[np.argmin(c)]), (lo_end, hi_end), False, (
             "chi^2 does not curve upwards in Gamma: the data do not pin Gamma, only the mean cosine is determined"
         )
     best = -b / (2 * a)
-    half = math.sqrt(1 / a)  # chi^2 rises by 1 at best +- sqrt(1/a)
+    rise, note = 1.0, "chi^2 parabola, interval where it rises by 1"
+    if dof and float(np.min(c)) > dof:
+        rise = float(np.min(c)) / dof
+        note = f"chi^2 parabola; chi2_min/dof = {rise:.2f} > 1, interval where it rises by that much"
+    half = math.sqrt(rise / a)
     lo, hi = best - half, best + half
     if lo <= lo_end or hi >= hi_end or not (lo_end <= best <= hi_end):
         best = min(max(best, lo_end), hi_end)
         return float(best), (max(lo, lo_end), min(hi, hi_end)), False, (
             "the data do not pin Gamma within the searched range: only the mean cosine is determined"
         )
-    return float(best), (float(lo), float(hi)), True, "chi^2 parabola, interval where it rises by 1"
+    return float(best), (float(lo), float(hi)), True, note
 
 
 def search_gamma(ds, wl, scene_for, start, settings: FitSettings, n, front, back, grid=GAMMA_GRID, progress=None, warm=False):
@@ -145,7 +156,20 @@ def search_gamma(ds, wl, scene_for, start, settings: FitSettings, n, front, back
         chi2.append(c)
         if progress:
             progress(f"Gamma {gamma:g}: chi2 {c:.1f}")
-    best, interval, determined, note = _interval_from_parabola(grid, chi2)
+    best, interval, determined, note = _interval_from_parabola(grid, chi2, points)
+    if determined and min(abs(best - x) for x in grid) > 0.02 * best:
+        # one more inner fit at the vertex: the parabola then runs through it
+        # and its nearest neighbours, so the coarse grid's shape error shrinks
+        near = fits[int(np.argmin([abs(x - best) for x in grid]))]
+        cur = dict(mu=near.mu, kappa=near.kappa, g=float(ghg_g_for_mean_cosine(jnp.asarray(near.mean_cosine), jnp.asarray(best))))
+        fit = fit_wavelength(scene_for(best), best, cur, settings, warm=True)
+        c, points = btdf_chi2(ds, thinnest, wl, fit, n, settings, front, back)
+        fits.append(fit)
+        chi2.append(c)
+        grid = (*grid, best)
+        if progress:
+            progress(f"Gamma {best:.3g}: chi2 {c:.1f}")
+        best, interval, determined, note = _interval_from_parabola(grid, chi2, points)
     return GammaSearch(best, interval, determined, tuple(grid), tuple(chi2), points, note), fits
 
 

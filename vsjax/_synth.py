@@ -261,20 +261,7 @@ def synthesize(
                     BRDF[i, j, k] = np.where(gon.mask("BRDF", a), brdf, np.nan)
                 if a in btdf_incidences:
                     BTDF[i, j, k] = np.where(gon.mask("BTDF", a), btdf, np.nan)
-    if not noise.off:
-        rng = np.random.default_rng(noise.seed)
-        for arr in (R, T):  # integral values: one distribution each
-            for idx in np.ndindex(*shape):
-                if np.isfinite(arr[idx]):
-                    arr[idx] = arr[idx] * noise.factors(rng, ())
-        for arr in (BRDF, BTDF):
-            for idx in np.ndindex(*shape):
-                if np.isfinite(arr[idx]).any():
-                    # azimuth-averaged at normal incidence: one value (one error) per theta
-                    per = (nt, 1) if incs[idx[2]] == 0 else (nt, nphi)
-                    arr[idx] = arr[idx] * noise.factors(rng, per)
-        for arr in (R, T, BRDF, BTDF):
-            np.maximum(arr, 0, out=arr, where=np.isfinite(arr))
+    _apply_noise(noise, incs, R, T, BRDF, BTDF)
     settings = dict(
         photons=photons, steps=steps, seed=seed, precision=precision, vsjax_version=__version__,
         front=face_spec(front), back=face_spec(back),
@@ -304,6 +291,50 @@ def synthesize(
 # (scattering falls with wavelength, so mu grows and long wavelengths pass
 # better; g varies by under 5 percent; weak absorption, a little more in the
 # blue; Gamma about 2.4).  The numbers are invented, not the paper's results.
+
+def _apply_noise(noise: Noise, incidences, R, T, BRDF, BTDF):
+    """Noise in place on (plate, wavelength, incidence[, theta, phi]) arrays: a
+    scale factor per integral value, factors per point of each distribution
+    (one per theta ring at normal incidence, where the rings are averages)."""
+    if noise.off:
+        return
+    rng = np.random.default_rng(noise.seed)
+    shape = R.shape
+    nt, nphi = BRDF.shape[-2:]
+    for arr in (R, T):  # integral values: one distribution each
+        for idx in np.ndindex(*shape):
+            if np.isfinite(arr[idx]):
+                arr[idx] = arr[idx] * noise.factors(rng, ())
+    for arr in (BRDF, BTDF):
+        for idx in np.ndindex(*shape):
+            if np.isfinite(arr[idx]).any():
+                per = (nt, 1) if incidences[idx[2]] == 0 else (nt, nphi)
+                arr[idx] = arr[idx] * noise.factors(rng, per)
+    for arr in (R, T, BRDF, BTDF):
+        np.maximum(arr, 0, out=arr, where=np.isfinite(arr))
+
+
+def add_noise(ds, noise: Noise):
+    """A copy of a noise-free virtual dataset with `noise` applied exactly as
+    `synthesize` applies it (the same draws for the same seed), so one set of
+    walks serves many noise seeds."""
+    if not isinstance(noise, Noise):
+        raise ValueError(f"noise = {noise!r} must be a vsjax Noise")
+    if not Noise(**json.loads(ds.attrs.get("noise", "{}"))).off:
+        raise ValueError("add_noise: the dataset already has noise (its `noise` attribute)")
+    out = ds.copy(deep=True)
+    shape = out["R"].shape
+    full = shape + (out.sizes["theta_deg"], out.sizes["phi_deg"])
+    arrays = {q: np.array(out[q].values, float) if q in out else np.full(full if q[1:3] == "TD" else shape, np.nan)
+              for q in ("R", "T", "BRDF", "BTDF")}
+    _apply_noise(noise, [float(a) for a in out["incidence_deg"].values], *arrays.values())
+    for q, a in arrays.items():
+        if q in out:
+            out[q].values[...] = a
+    out.attrs["noise"] = json.dumps(dataclasses.asdict(noise))
+    return out
+
+
 def pmma_like_truth() -> dict:
     return dict(
         mu=lambda w: 0.125 * (w / 560.0) ** 0.8,
