@@ -19,30 +19,16 @@ stalled 20 percent away along the mu-g valley (the direction the data pin
 least) in a pit of the jittery common-random-number surface; the paper's 3-D
 Nelder-Mead 429 evaluations, 70 percent away.
 
-Stages: a first search with `photons_start` photons per configuration, then
-one with `photons` from its optimum (a warm start, `warm=True`, from a
-neighbouring wavelength or Gamma skips the first).  Nelder-Mead uses a wide
-simplex, then a narrow one, then restarts from a fresh simplex around the
-optimum (the paper restarts because MC noise can stop Nelder-Mead early) until
-a restart no longer improves Phi by more than `rtol` relative.  Each stage's
-walks are compiled for its photon count (`sized`); by common random numbers the
-first photons of every stage are the same walks, so the surface only sharpens.
-Stopping below the MC noise is pointless: Gauss-Newton stops when two
-iterations in a row do not lower Phi by `rtol` relative (at the noise floor the
-iterates wander in the jitter) and keeps the best point seen.
-
-Final point (`_linearize`, one compiled call of 5 walk equivalents): the model
-values, the profiled kappa and two independent Jacobian estimates, whose cross
-product gives the linearized uncertainty without the upward bias that MC noise
-gives a single estimate (see `_uncertainty`).
-
-What the paper's plates pin (measured, `benchmarks/roundtrip.py`): at h/mu
-12-31 with integral R and T only, one direction, about (0.69 log mu + 0.69
-log kappa - 0.21 atanh g), moves the 24 residuals by only ~0.05 per unit; along
-it Phi rises by 3e-4 over +-25 percent in mu, below the MC noise of Phi at the
-standard preset (2e4 photons per configuration), so noise-free data come back
-only to ~15 percent in mu and kappa there (g and the mean cosine to ~4
-percent, kappa/mu to ~1 percent); the uncertainty says so (`determined` False).
+Stages: a first search with `photons_start` photons per configuration and a
+wide simplex, then one with `photons` from its optimum with a narrow simplex,
+then restarts from a fresh simplex around the optimum (the paper restarts
+because MC noise can stop Nelder-Mead early) until a restart no longer improves
+Phi by more than `rtol` relative, at most `restarts` times.  The photon count
+is a traced argument: every stage reuses one compilation, and by common random
+numbers the first photons of every stage are the same walks, so the surface
+only sharpens.  Stopping below the MC noise is pointless: the default tolerance
+(1e-3 in log mu and atanh g, i.e. 0.1 percent in mu) sits below the parameter
+scatter that the standard preset's MC noise causes.
 """
 
 from __future__ import annotations
@@ -307,37 +293,34 @@ def _gauss_newton(scene, gamma, photons, theta, settings, max_iterations=10):
     that jitter, so Gauss-Newton converges to the minimum of the smoothed
     surface where a simplex stalls in a jitter pit; steps are not required to
     lower Phi (a comparison of nearby points is jitter-dominated) but are
-    limited to a trust region of at most `_MAX_STEP`.  Returns (theta, Phi,
-    evaluations, converged)."""
+    limited to `_MAX_STEP`.  Returns (theta, Phi, evaluations, converged)."""
     g_, p_ = jnp.asarray(gamma, float), jnp.asarray(photons, jnp.int32)
-    evaluations, stale, radius = 0, 0, _MAX_STEP
-    best = (math.inf, theta, None, None)  # Phi, theta, residuals, Jacobian
+    evaluations, best, stale = 0, (math.inf, theta), 0
     for _ in range(max_iterations):
         pts = np.stack([theta, theta + FD_STEP * np.eye(2)[0], theta + FD_STEP * np.eye(2)[1]])
         r, _, f = _profiled_points(scene, g_, p_, jnp.asarray(pts))
         r, f0 = np.asarray(r, float), float(f[0])
         evaluations += 3
-        J = (r[1:] - r[0]).T / FD_STEP  # (2C, 2)
-        # a trust region around the best point seen: an iterate that does not
-        # improve on it sends the next step back there, half as long (a step
-        # that overshoots a curved valley is not followed); at the noise floor
-        # the comparisons are jitter, the region shrinks, and after three such
-        # iterations in a row the search stops
+        # at the noise floor the iterates wander in the jitter: keep the best
+        # point seen and stop once two iterations in a row have not improved it
         if f0 < best[0] * (1 - settings.rtol):
-            best, stale, radius = (f0, theta, r[0], J), 0, min(2 * radius, _MAX_STEP)
+            best, stale = (f0, theta), 0
         else:
             stale += 1
-            radius /= 2
             if f0 < best[0]:
-                best = (f0, theta, r[0], J)
-            if stale >= 3:
+                best = (f0, theta)
+            if stale >= 2:
                 return best[1], best[0], evaluations, True
-        step, *_ = np.linalg.lstsq(best[3], -best[2], rcond=None)
-        step = step * min(1.0, radius / max(np.max(np.abs(step)), 1e-300))
+        J = (r[1:] - r[0]).T / FD_STEP  # (2C, 2)
+        step = _limited(np.linalg.lstsq(J, -r[0], rcond=None)[0])
         if np.max(np.abs(step)) < settings.rtol:
             return best[1], best[0], evaluations, True
-        theta = best[1] + step
+        theta = theta + step
     return best[1], best[0], evaluations, False
+
+
+def _limited(step):
+    return step * min(1.0, _MAX_STEP / max(np.max(np.abs(step)), 1e-300))
 
 
 _MAX_STEP = 0.3  # a trust region: at most a factor e^0.3 in mu per iteration
