@@ -95,6 +95,22 @@ def test_gamma_interval_from_a_parabola():
     assert not determined and (lo, hi) == (1.5, 3.5) and "mean cosine" in note
 
 
+def test_gamma_interval_is_local_and_scaled_by_the_misfit():
+    """A chi^2 that climbs steeply towards small Gamma (as the BTDF's does) is
+    not a parabola over the grid: the vertex comes from the lowest point and
+    its neighbours, in any grid order; with chi2_min/dof = 4.04 the interval
+    is where chi^2 rises by that much (the Birge ratio)."""
+    grid = (3.5, 1.5, 2.0, 3.0, 2.5)  # unsorted, as after a refinement point
+    a, dof = 40.0, 10
+    chi2 = [a * (g - 2.6) ** 2 + 40 + (1e4 if g < 1.75 else 0.0) for g in grid]
+    best, (lo, hi), determined, note = _interval_from_parabola(grid, chi2)
+    assert determined and best == pytest.approx(2.6, abs=1e-9)
+    assert hi - lo == pytest.approx(2 * a**-0.5, abs=1e-9)
+    best, (lo, hi), determined, note = _interval_from_parabola(grid, chi2, dof)
+    assert determined and "chi2_min/dof" in note
+    assert hi - lo == pytest.approx(2 * (min(chi2) / dof / a) ** 0.5, abs=1e-9)
+
+
 def test_round_trip_within_the_mc_uncertainty(sphere_data):
     """Gamma fixed at the truth: the fit lands within 4 linearized MC standard
     deviations (model and data noise together) of the generating values."""

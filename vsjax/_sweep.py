@@ -9,10 +9,12 @@ per wavelength), written to `out` after every wavelength and resumed from it.
    then for each the normal-incidence BTDF of the thinnest plate against the
    measured one: chi^2 over the measured points, with the per-distribution
    scale factor of the paper profiled out (so only the shape counts) and
-   sigma^2 = (accuracy x model)^2 + (model's MC standard error)^2.  A quadratic
-   in Gamma fitted to chi^2 gives the minimum and the interval where chi^2 rises
-   by 1 above it (68 percent for one parameter).  If the parabola does not open
-   upwards or the interval reaches the ends of the grid, the data do not pin
+   sigma^2 = (accuracy x model)^2 + (model's MC standard error)^2.  The
+   parabola through the lowest chi^2 and its two neighbours, one more inner fit
+   at its vertex, and the parabola again give the minimum and the interval
+   where chi^2 rises by 1 (68 percent for one parameter; by chi2_min/dof where
+   that exceeds 1, the errors scaled to the misfit).  If the parabola does not
+   open upwards or the interval reaches the ends of the grid, the data do not pin
    Gamma: the result says so (`gamma_determined = False`, the interval is the
    whole grid) and only the mean cosine is meaningful.
 2. Sweep: the central wavelength first (several starts; distinct minima are
