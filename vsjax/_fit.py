@@ -284,7 +284,7 @@ def _linearized(scene, gamma, photons, theta, kappa=None):
 def _gauss_newton(scene, gamma, photons, theta, settings, max_iterations=10):
     """Gauss-Newton on the residual vector over (log mu, atanh g), kappa
     profiled, with a secant Jacobian from forward differences of `FD_STEP`
-    recomputed at every iterate (the wide first stage, far from the optimum).
+    recomputed at every iterate.
 
     NOTE: the walks are not differentiable in mu and g (their counts are
     integers), and with common random numbers they are smooth only on scales
