@@ -3,7 +3,7 @@ interval, round trips, resumption.
 
 Tolerances: a fit to Monte Carlo data is limited by the MC noise of the model
 and of the data; `_fit.linearized_uncertainty` turns the standard errors into
-parameter standard deviations (`*_mc`), and the round trips allow 3 of them
+parameter standard deviations (`*_mc`), and the round trips allow 4 of them
 (with the data's MC noise added in quadrature).  Plates are thin (h/mu 2-5) to
 keep walks short for CI.
 """

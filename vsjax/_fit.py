@@ -312,15 +312,12 @@ def _gauss_newton(scene, gamma, photons, theta, settings, max_iterations=10):
             if stale >= 2:
                 return best[1], best[0], evaluations, True
         J = (r[1:] - r[0]).T / FD_STEP  # (2C, 2)
-        step = _limited(np.linalg.lstsq(J, -r[0], rcond=None)[0])
+        step, *_ = np.linalg.lstsq(J, -r[0], rcond=None)
+        step = step * min(1.0, _MAX_STEP / max(np.max(np.abs(step)), 1e-300))
         if np.max(np.abs(step)) < settings.rtol:
             return best[1], best[0], evaluations, True
         theta = theta + step
     return best[1], best[0], evaluations, False
-
-
-def _limited(step):
-    return step * min(1.0, _MAX_STEP / max(np.max(np.abs(step)), 1e-300))
 
 
 _MAX_STEP = 0.3  # a trust region: at most a factor e^0.3 in mu per iteration
@@ -348,7 +345,7 @@ def fit_wavelength(
     start = {**DEFAULT_START, **(start or {})}
     m = settings.method
     theta = _to_theta(start["mu"], start["kappa"], start["g"], m)
-    stages, evaluations, status = [], 0, "converged"
+    stages, evaluations = [], 0
     if m == "gauss-newton":
         for photons in (settings.photons,) if warm else (settings.photons_start, settings.photons):
             theta, f, ev, ok = _gauss_newton(sized(scene, photons), gamma, photons, theta, settings)
@@ -399,10 +396,10 @@ def _simplex_stages(scene, gamma, theta, settings, stages):
 _SIGMA_CAP = 1.0
 
 
-def _uncertainty(scene: Scene, J, mc, mu, kappa, g, gamma) -> dict:
+def _uncertainty(scene: Scene, J, R_stderr, T_stderr, mu, kappa, g, gamma) -> dict:
     """Standard deviations from two independent estimates J = (Ja, Jb) of the
     Jacobian (2C, 3) of R/R_E, T/T_E in (log mu, logit kappa, atanh g) and the
-    model's relative MC standard errors `mc` (see `linearized_uncertainty`).
+    model's standard errors (see `linearized_uncertainty`).
 
     NOTE: the mu and g columns are differences of walks that do not share all
     photons' fates, so each entry carries MC noise.  Along the direction the
@@ -412,6 +409,8 @@ def _uncertainty(scene: Scene, J, mc, mu, kappa, g, gamma) -> dict:
     independent estimates has no such bias.  A direction whose information is
     below 1 / _SIGMA_CAP^2 is reported at that cap and flagged."""
     Ja, Jb = J
+    E = np.concatenate([np.asarray(scene.R_E, float), np.asarray(scene.T_E, float)])
+    mc = np.concatenate([R_stderr, T_stderr]) / E  # relative
     dmc = float(jax.grad(lambda x: ghg_mean_cosine(x, jnp.asarray(float(gamma))))(jnp.asarray(float(g))))
     out = {}
     for tag, var in (("", np.asarray(scene.rel_uncertainty, float) ** 2 + mc**2), ("_mc", mc**2)):
@@ -441,9 +440,8 @@ def linearized_uncertainty(scene: Scene, mu, kappa, g, gamma, photons) -> dict:
     sampler gives the real thing."""
     kappa = min(max(kappa, 1e-7), 1 - 1e-7)
     theta = np.array([math.log(mu), math.atanh(g)])
-    _, (R, T, Rs, Ts), J = _linearized(scene, gamma, photons, theta, kappa)
-    E = np.concatenate([np.asarray(scene.R_E, float), np.asarray(scene.T_E, float)])
-    return _uncertainty(scene, J, np.concatenate([Rs, Ts]) / E, mu, kappa, g, gamma)
+    _, (_, _, Rs, Ts), J = _linearized(scene, gamma, photons, theta, kappa)
+    return _uncertainty(scene, J, Rs, Ts, mu, kappa, g, gamma)
 
 
 def _finish(scene, gamma, theta, values, J, status, evaluations, stages, t0) -> PointFit:
@@ -453,8 +451,7 @@ def _finish(scene, gamma, theta, values, J, status, evaluations, stages, t0) -> 
     mu, g = math.exp(theta[0]), float(np.clip(math.tanh(theta[1]), -G_MAX, G_MAX))
     if not np.isfinite(f):
         status = "failed: non-finite objective"
-    E = np.concatenate([np.asarray(scene.R_E, float), np.asarray(scene.T_E, float)])
-    unc = _uncertainty(scene, J, np.concatenate([Rs, Ts]) / E, mu, kappa, g, gamma)
+    unc = _uncertainty(scene, J, Rs, Ts, mu, kappa, g, gamma)
     return PointFit(
         mu=mu, kappa=kappa, g=g, gamma=float(gamma), mean_cosine=float(ghg_mean_cosine(jnp.asarray(g), jnp.asarray(float(gamma)))),
         phi=f, status=status, evaluations=evaluations, wall_s=time.perf_counter() - t0,

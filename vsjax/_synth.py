@@ -287,11 +287,6 @@ def synthesize(
     return ds
 
 
-# The bundled virtual material: a milky PMMA with the paper's qualitative trends
-# (scattering falls with wavelength, so mu grows and long wavelengths pass
-# better; g varies by under 5 percent; weak absorption, a little more in the
-# blue; Gamma about 2.4).  The numbers are invented, not the paper's results.
-
 def _apply_noise(noise: Noise, incidences, R, T, BRDF, BTDF):
     """Noise in place on (plate, wavelength, incidence[, theta, phi]) arrays: a
     scale factor per integral value, factors per point of each distribution
@@ -300,18 +295,21 @@ def _apply_noise(noise: Noise, incidences, R, T, BRDF, BTDF):
         return
     rng = np.random.default_rng(noise.seed)
     shape = R.shape
-    nt, nphi = BRDF.shape[-2:]
     for arr in (R, T):  # integral values: one distribution each
         for idx in np.ndindex(*shape):
             if np.isfinite(arr[idx]):
                 arr[idx] = arr[idx] * noise.factors(rng, ())
     for arr in (BRDF, BTDF):
+        if arr is None:  # not in the dataset
+            continue
+        nt, nphi = arr.shape[-2:]
         for idx in np.ndindex(*shape):
             if np.isfinite(arr[idx]).any():
                 per = (nt, 1) if incidences[idx[2]] == 0 else (nt, nphi)
                 arr[idx] = arr[idx] * noise.factors(rng, per)
     for arr in (R, T, BRDF, BTDF):
-        np.maximum(arr, 0, out=arr, where=np.isfinite(arr))
+        if arr is not None:
+            np.maximum(arr, 0, out=arr, where=np.isfinite(arr))
 
 
 def add_noise(ds, noise: Noise):
@@ -323,18 +321,19 @@ def add_noise(ds, noise: Noise):
     if not Noise(**json.loads(ds.attrs.get("noise", "{}"))).off:
         raise ValueError("add_noise: the dataset already has noise (its `noise` attribute)")
     out = ds.copy(deep=True)
-    shape = out["R"].shape
-    full = shape + (out.sizes["theta_deg"], out.sizes["phi_deg"])
-    arrays = {q: np.array(out[q].values, float) if q in out else np.full(full if q[1:3] == "TD" else shape, np.nan)
-              for q in ("R", "T", "BRDF", "BTDF")}
+    arrays = {q: np.array(out[q].values, float) if q in out else None for q in ("R", "T", "BRDF", "BTDF")}
     _apply_noise(noise, [float(a) for a in out["incidence_deg"].values], *arrays.values())
     for q, a in arrays.items():
-        if q in out:
+        if a is not None:
             out[q].values[...] = a
     out.attrs["noise"] = json.dumps(dataclasses.asdict(noise))
     return out
 
 
+# The bundled virtual material: a milky PMMA with the paper's qualitative trends
+# (scattering falls with wavelength, so mu grows and long wavelengths pass
+# better; g varies by under 5 percent; weak absorption, a little more in the
+# blue; Gamma about 2.4).  The numbers are invented, not the paper's results.
 def pmma_like_truth() -> dict:
     return dict(
         mu=lambda w: 0.125 * (w / 560.0) ** 0.8,
