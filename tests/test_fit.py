@@ -93,6 +93,9 @@ def test_gamma_interval_from_a_parabola():
     # flat: the data do not pin Gamma, and the interval is the whole grid
     best, (lo, hi), determined, note = _interval_from_parabola(grid, [30.0 + 1e-3 * g for g in grid])
     assert not determined and (lo, hi) == (1.5, 3.5) and "mean cosine" in note
+    # the vertex below the grid (chi^2 still falling at 1.5): the whole grid, ordered
+    best, (lo, hi), determined, note = _interval_from_parabola(grid, [a * (g - 1.0) ** 2 for g in grid])
+    assert not determined and best == 1.5 and (lo, hi) == (1.5, 3.5)
 
 
 def test_gamma_interval_is_local_and_scaled_by_the_misfit():

@@ -135,7 +135,7 @@ def _interval_from_parabola(grid, chi2, dof: int | None = None):
     lo, hi = best - half, best + half
     if lo <= lo_end or hi >= hi_end or not (lo_end <= best <= hi_end):
         best = min(max(best, lo_end), hi_end)
-        return float(best), (max(lo, lo_end), min(hi, hi_end)), False, (
+        return float(best), (lo_end, hi_end), False, (
             "the data do not pin Gamma within the searched range: only the mean cosine is determined"
         )
     return float(best), (float(lo), float(hi)), True, note
@@ -147,30 +147,29 @@ def search_gamma(ds, wl, scene_for, start, settings: FitSettings, n, front, back
     warm-started from the previous one anyway)."""
     thinnest = str(ds["plate"].values[int(np.argmin(ds["thickness_mm"].values))])
     fits, chi2, points = [], [], 0
-    cur = dict(start)
-    for gamma in grid:
-        if fits:  # keep the previous mean cosine: the direction R and T barely feel
-            mc = fits[-1].mean_cosine
-            cur = dict(mu=fits[-1].mu, kappa=fits[-1].kappa, g=float(ghg_g_for_mean_cosine(jnp.asarray(mc), jnp.asarray(gamma))))
-        fit = fit_wavelength(scene_for(gamma), gamma, cur, settings, warm=warm or bool(fits))
+
+    def fit_at(gamma, cur, warm_start):
+        nonlocal points
+        fit = fit_wavelength(scene_for(gamma), gamma, cur, settings, warm=warm_start)
         c, points = btdf_chi2(ds, thinnest, wl, fit, n, settings, front, back)
         fits.append(fit)
         chi2.append(c)
         if progress:
-            progress(f"Gamma {gamma:g}: chi2 {c:.1f}")
+            progress(f"Gamma {gamma:.3g}: chi2 {c:.1f}")
+
+    def keeping_mean_cosine(fit, gamma):  # the direction R and T barely feel
+        g = ghg_g_for_mean_cosine(jnp.asarray(fit.mean_cosine), jnp.asarray(gamma))
+        return dict(mu=fit.mu, kappa=fit.kappa, g=float(g))
+
+    for gamma in grid:
+        fit_at(gamma, keeping_mean_cosine(fits[-1], gamma) if fits else dict(start), warm or bool(fits))
     best, interval, determined, note = _interval_from_parabola(grid, chi2, points)
     if determined and min(abs(best - x) for x in grid) > 0.02 * best:
         # one more inner fit at the vertex: the parabola then runs through it
         # and its nearest neighbours, so the coarse grid's shape error shrinks
         near = fits[int(np.argmin([abs(x - best) for x in grid]))]
-        cur = dict(mu=near.mu, kappa=near.kappa, g=float(ghg_g_for_mean_cosine(jnp.asarray(near.mean_cosine), jnp.asarray(best))))
-        fit = fit_wavelength(scene_for(best), best, cur, settings, warm=True)
-        c, points = btdf_chi2(ds, thinnest, wl, fit, n, settings, front, back)
-        fits.append(fit)
-        chi2.append(c)
+        fit_at(best, keeping_mean_cosine(near, best), True)
         grid = (*grid, best)
-        if progress:
-            progress(f"Gamma {best:.3g}: chi2 {c:.1f}")
         best, interval, determined, note = _interval_from_parabola(grid, chi2, points)
     return GammaSearch(best, interval, determined, tuple(grid), tuple(chi2), points, note), fits
 
