@@ -111,7 +111,7 @@ def residual_vs_steps(step_caps, taus, photons):
         config = Walk(n_photons=photons, n_steps=steps)
         k = len(taus)
         tally = _estimate._jit_walk_batch(config, jnp.asarray(taus), jnp.full(k, PLATE["n"]), jnp.ones(k),
-                      vsjax.HenyeyGreenstein(jnp.full(k, PLATE["g"])), jax.random.key(0), jnp.full(k, PLATE["kappa"]))
+                      vsjax.HenyeyGreenstein(jnp.full(k, PLATE["g"])), jax.random.split(jax.random.key(0), k), jnp.full(k, PLATE["kappa"]))
         for i, tau in enumerate(taus):
             t = jax.tree_util.tree_map(lambda x: x[i], tally)
             est = _estimate.integrals(t, PLATE["kappa"])

@@ -16,7 +16,7 @@ import pytest
 
 import vsjax
 from vsjax._fit import FitSettings, fit_wavelength, nelder_mead
-from vsjax._objective import build_scene, phi_at_kappa, profile_kappa, scene_tally
+from vsjax._objective import build_scene, model_values, phi_at_kappa, profile_kappa, scene_tally
 from vsjax._sweep import _interval_from_parabola, fit_dataset
 from vsjax._synth import synthesize
 from vsjax._instrument import Goniometer
@@ -80,6 +80,27 @@ def test_profile_kappa_is_the_minimum_over_kappa(sphere_data):
     assert float(f) <= brute.min() + 1e-12
     k_best = grid[np.argmin(brute)]
     assert abs(math.log(float(kappa) / k_best)) < 0.2
+
+
+def test_configurations_have_independent_streams_and_parameters_common_ones(sphere_data):
+    """Two plates of the same thickness are separate measurements: their walks
+    differ (a shared MC error across configurations biased noise-free fits),
+    while each configuration keeps its photons when mu changes, so a 0.01 percent
+    step in mu moves R by far less than its standard error (independent walks:
+    by sqrt(2) of it)."""
+    ds = sphere_data.sel(plate=["a", "a"]).assign_coords(plate=["a", "a2"])
+    scene = build_scene(ds, 560.0, photons=2000, steps=400, gamma_fixed_hg=True, angles=(10.0,))
+    R0, se = model_values_at(scene, 0.1)
+    assert R0.shape == (2,) and R0[0] != R0[1]
+    assert abs(R0[0] - R0[1]) < 5 * math.sqrt(2) * se[0]
+    R1, _ = model_values_at(scene, 0.10001)
+    assert np.all(np.abs(R1 - R0) < 0.2 * se)
+
+
+def model_values_at(scene, mu):
+    tally = scene_tally(scene, jnp.asarray(mu), jnp.asarray(0.7), jnp.asarray(1.5), jnp.asarray(2000, jnp.int32))
+    R, _, R_se, _ = model_values(scene, tally, jnp.asarray(0.01))
+    return np.asarray(R), np.asarray(R_se)
 
 
 def test_gamma_interval_from_a_parabola():

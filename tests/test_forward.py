@@ -63,7 +63,7 @@ def ad_grid_tallies():
     g = jnp.asarray([c[1] for c in combos])
     nu = jnp.asarray([math.cos(math.radians(c[2])) for c in combos])
     n = jnp.full(len(combos), 1.495)
-    tally = _estimate._jit_walk_batch(config, tau, n, nu, vsjax.HenyeyGreenstein(g), jax.random.key(1), jnp.zeros(len(combos)))
+    tally = _estimate._jit_walk_batch(config, tau, n, nu, vsjax.HenyeyGreenstein(g), jax.random.split(jax.random.key(1), len(combos)), jnp.zeros(len(combos)))
     return combos, tally
 
 
@@ -148,6 +148,22 @@ def test_batch_equals_loop():
         s = vsjax.forward(**case, photons=5000, steps=STEPS)
         for key in ("R", "T", "A", "residual", "R_stderr"):
             assert float(getattr(b, key)) == float(getattr(s, key))
+
+
+def test_streams_make_cases_independent():
+    """Without streams every case walks the seed's photons (a copy of a case gives
+    the same numbers); with streams each case its own, and `forward(stream=s)`
+    is that case alone."""
+    case = dict(thickness=1.55, n=1.495, mu=0.155, kappa=0.001, g=0.75)
+    shared = vsjax.forward_batch([case, case], photons=2000, steps=STEPS)
+    assert float(shared[0].R) == float(shared[1].R)
+    own = vsjax.forward_batch([case, case], photons=2000, steps=STEPS, streams=[7, 8])
+    assert float(own[0].R) != float(own[1].R)
+    assert abs(float(own[0].R - own[1].R)) < 5 * math.sqrt(2) * float(own[0].R_stderr)
+    assert float(vsjax.forward(**case, photons=2000, steps=STEPS, stream=8).R) == float(own[1].R)
+    for bad in ([1], [1, -1], [1, 2**31], [1, 2.0]):
+        with pytest.raises(ValueError, match="streams"):
+            vsjax.forward_batch([case, case], photons=2000, steps=STEPS, streams=bad)
 
 
 def test_hash_and_threefry_generators_agree():

@@ -1,7 +1,7 @@
 """The virtual-sample generator: forward model, instrument mask, noise model, dataset.
 
 - With the noise off, every value is bitwise `vsjax.forward`'s (same seed,
-  photons, steps, precision, grid), the delta functions spread over the bin that
+  photons, steps, precision, grid, the configuration's stream), the delta functions spread over the bin that
   holds them and the distributions azimuth-averaged at normal incidence, as the
   generator's docstring states.
 - Noise statistics: tolerances are Z = 4 standard errors of the statistic for
@@ -25,7 +25,9 @@ import xarray as xr
 
 import vsjax
 from vsjax._dataset import read_dataset, validate, write_csv, write_netcdf
-from vsjax._synth import Noise, PAPER_PLATES, add_noise, default_goniometer, face_spec, pmma_like_truth, synthesize
+from vsjax._synth import (
+    Noise, PAPER_PLATES, add_noise, default_goniometer, face_spec, measurement_stream, pmma_like_truth, synthesize,
+)
 
 # a noisy virtual sample may have R + T above 1 by more than the declared accuracy
 pytestmark = pytest.mark.filterwarnings("ignore:.*exceeds 1 by more than:vsjax._dataset.DataWarning")
@@ -67,6 +69,7 @@ def reference():
                 out[p, w, a] = vsjax.forward(
                     h, N_HOST, float(mu[j]), TRUTH["kappa"](w), TRUTH["g"](w), gamma, a,
                     photons=PHOTONS, steps=STEPS, seed=3, precision="float32", grid=GON.grid(),
+                    stream=measurement_stream(h, w, a),
                 )
     return out
 

@@ -131,16 +131,16 @@ def estimate(tally: WalkTally, kappa: Array, config: Walk) -> Estimate:
 
 
 @eqx.filter_jit
-def _jit_walk_batch(config, tau, n, nu_in, phase, key, kappa, photons=None):
-    """Cases one after another in one compiled call.
+def _jit_walk_batch(config, tau, n, nu_in, phase, keys, kappa, photons=None):
+    """Cases one after another in one compiled call, case i with keys[i].
 
     NOTE: lax.map, not vmap: a vmapped while-loop runs every case until the
     slowest has finished, which cost 30 percent on the paper's 12 configurations.
     """
     if photons is None:
         photons = jnp.full(tau.shape, config.n_photons, jnp.int32)
-    one = lambda a: walk(config, a[0], a[1], a[2], a[3], key, a[4], a[5])
-    return lax.map(one, (tau, n, nu_in, phase, kappa, photons))
+    one = lambda a: walk(config, a[0], a[1], a[2], a[3], a[6], a[4], a[5])
+    return lax.map(one, (tau, n, nu_in, phase, kappa, photons, keys))
 
 
 def _phase_for(g, gamma) -> AbstractPhase:
@@ -187,6 +187,7 @@ def forward(
     lanes: int = 16384,
     front=Smooth(),
     back=Smooth(),
+    stream: int | None = None,
 ) -> Estimate:
     """One forward model of a plate.
 
@@ -194,7 +195,9 @@ def forward(
     `kappa` absorption probability per interaction, `g` and `gamma` of the
     generalized Henyey-Greenstein phase function (gamma = 1.5: Henyey-Greenstein),
     `incidence` polar angle of the beam in air (degrees), `photons`, `steps` (cap
-    per photon), `seed`, `precision`, `grid` (exit bins for BRDF/BTDF, or None).
+    per photon), `seed`, `precision`, `grid` (exit bins for BRDF/BTDF, or None),
+    `stream` (None: the seed's key; an integer: `fold_in(key, stream)`, as
+    `forward_batch`'s `streams`).
 
     **Returns:** an `Estimate`.
     """
@@ -202,7 +205,7 @@ def forward(
     case = dict(thickness=thickness, n=n, mu=mu, kappa=kappa, g=g, gamma=gamma, incidence=incidence)
     return forward_batch(
         [case], photons=photons, steps=steps, seed=seed, precision=precision, grid=grid, lanes=lanes,
-        front=front, back=back,
+        front=front, back=back, streams=None if stream is None else [stream],
     )[0]
 
 
@@ -220,13 +223,18 @@ def forward_batch(
     lanes: int = 16384,
     front=Smooth(),
     back=Smooth(),
+    streams: list[int] | None = None,
 ) -> list[Estimate]:
     """Many forward models in one compiled call, with common random numbers.
 
     **Arguments:** `cases`, a list of dicts with the keys of `forward`'s physical
     arguments (`gamma` defaults to 1.5, `incidence` to 0); the rest as in `forward`,
     shared by all cases; `photons` may also be one count per case.  Cases of one
-    phase-function type share one compilation.
+    phase-function type share one compilation.  `streams`: None, every case walks
+    with the seed's key (common random numbers across cases: differences between
+    cases are smooth); or one integer in [0, 2**31) per case, case i walking with
+    `fold_in(key, streams[i])` (cases that stand for separate measurements get
+    independent MC errors; a shared error would look like a parameter change).
 
     **Returns:** one `Estimate` per case, in order.
     """
@@ -235,6 +243,10 @@ def forward_batch(
     counts = [photons] * len(cases) if isinstance(photons, (int, np.integer)) else list(photons)
     if len(counts) != len(cases):
         raise ValueError(f"photons: {len(counts)} counts for {len(cases)} cases")
+    if streams is not None and (
+        len(streams) != len(cases) or not all(isinstance(s, (int, np.integer)) and 0 <= s < 2**31 for s in streams)
+    ):
+        raise ValueError(f"streams: need one integer in [0, 2**31) per case ({len(cases)}), got {streams!r}")
     full = []
     for i, case in enumerate(cases):
         unknown = set(case) - set(CASE_FIELDS)
@@ -256,9 +268,13 @@ def forward_batch(
     nu_in = jnp.asarray(np.cos(np.radians(col["incidence"])), dtype)
     phase = _phase_for(jnp.asarray(col["g"], dtype), jnp.asarray(col["gamma"], dtype))
     kappa = jnp.asarray(col["kappa"], dtype)
+    key = jax.random.key(seed)
+    if streams is None:
+        keys = jnp.broadcast_to(key, (len(full),))
+    else:
+        keys = jax.vmap(lambda s: jax.random.fold_in(key, s))(jnp.asarray(streams, jnp.uint32))
     tally = _jit_walk_batch(
-        config, tau, jnp.asarray(col["n"], dtype), nu_in, phase, jax.random.key(seed), kappa,
-        jnp.asarray(counts, jnp.int32),
+        config, tau, jnp.asarray(col["n"], dtype), nu_in, phase, keys, kappa, jnp.asarray(counts, jnp.int32),
     )
     return [
         estimate(jax.tree_util.tree_map(lambda x: x[i], tally), kappa[i], config) for i in range(len(full))

@@ -8,8 +8,12 @@ Protocol
   and transmittance R_E, T_E with their weights w.  `build_scene(ds, ...)` makes
   one from a dataset (`_dataset.py` schema).
 - `scene_tally(scene, mu, g, gamma, photons)` runs every configuration in one
-  compiled call with one key (common random numbers): the walks depend on
-  (mu, g, gamma) only.
+  compiled call; configuration c walks with `fold_in(scene.key, c)`.  Common
+  random numbers across parameter values (the walks of a configuration depend
+  on (mu, g, gamma) only, so Phi is smooth), independent ones across
+  configurations: with one key for all, the MC errors of all plates and angles
+  were coherent (R +0.5 percent in every one, T -0.5 percent), which looks like
+  a parameter change and moved noise-free fits by up to 48 percent in mu.
 - `model_values(scene, tally, kappa)`: R_T, T_T of every configuration as the
   instrument reports them, for any kappa, from the same walks (the counts by
   interaction number; `_estimate.py`).
@@ -100,11 +104,12 @@ def scene_tally(scene: Scene, mu, g, gamma, photons) -> WalkTally:
     C = tau.shape[0]
     count = jnp.broadcast_to(jnp.asarray(photons, jnp.int32), (C,))
     n = jnp.broadcast_to(scene.n.astype(dtype), (C,))
-    mapped = (tau, n, scene.nu_in.astype(dtype), phase, count)
+    keys = jax.vmap(lambda c: jax.random.fold_in(scene.key, c))(jnp.arange(C, dtype=jnp.uint32))
+    mapped = (tau, n, scene.nu_in.astype(dtype), phase, count, keys)
     if scene.measured is None:
-        one = lambda a: walk(scene.config, a[0], a[1], a[2], a[3], scene.key, jnp.zeros((), dtype), a[4])
+        one = lambda a: walk(scene.config, a[0], a[1], a[2], a[3], a[5], jnp.zeros((), dtype), a[4])
         return lax.map(one, mapped)
-    one = lambda a: walk(scene.config, a[0], a[1], a[2], a[3], scene.key, jnp.zeros((), dtype), a[4], a[5])
+    one = lambda a: walk(scene.config, a[0], a[1], a[2], a[3], a[5], jnp.zeros((), dtype), a[4], a[6])
     return lax.map(one, mapped + (scene.measured,))
 
 

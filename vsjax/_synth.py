@@ -22,7 +22,10 @@ and returns a dataset (`_dataset.py` schema) with
 Each incidence angle is one `forward_batch` call over the plates, with the same
 settings as `vsjax.forward` would use for one case, so with the noise off the
 values are bitwise those of `vsjax.forward` (same seed, photons, steps,
-precision, grid).
+precision, grid, and `stream=measurement_stream(h, wavelength, incidence)`).
+Every measured configuration has its own random stream, named by the
+configuration itself (so a slice regenerates the same walks): separate
+measurements have independent MC errors, as real ones do.
 
 Noise model (`Noise`, numpy generator seeded by `Noise.seed`): every measured
 distribution (one plate, wavelength, incidence and quantity; each integral
@@ -44,6 +47,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import zlib
 from collections.abc import Callable, Mapping
 
 import numpy as np
@@ -170,6 +174,12 @@ def _angles(name, value) -> tuple[float, ...]:
         raise ValueError(f"{name} = {value!r} must be a list of angles in degrees") from None
 
 
+def measurement_stream(thickness_mm: float, wavelength_nm: float, incidence_deg: float) -> int:
+    """The random stream of one measured configuration (an integer in [0, 2**31))."""
+    name = f"{float(thickness_mm):.9g}|{float(wavelength_nm):.9g}|{float(incidence_deg):.9g}"
+    return zlib.crc32(name.encode()) & 0x7FFFFFFF
+
+
 def synthesize(
     truth: Mapping[str, Callable | float | np.ndarray],
     wavelength_nm,
@@ -239,7 +249,7 @@ def synthesize(
             ]
             ests = forward_batch(
                 cases, photons=photons, steps=steps, seed=seed, precision=precision, grid=grid,
-                front=front, back=back,
+                front=front, back=back, streams=[measurement_stream(thickness_mm[p], w, a) for p in plates],
             )
             for i, e in enumerate(ests):
                 R[i, j, k], T[i, j, k] = float(e.R), float(e.T)
