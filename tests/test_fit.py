@@ -8,15 +8,20 @@ parameter standard deviations (`*_mc`), and the round trips allow 4 of them
 keep walks short for CI.
 """
 
+import json
 import math
 
+import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import vsjax
 from vsjax._fit import FitSettings, fit_wavelength, nelder_mead
-from vsjax._objective import build_scene, model_values, phi_at_kappa, profile_kappa, scene_tally
+from vsjax._objective import (
+    SHAPE_PHOTONS, SHAPE_STREAM, build_scene, goniometer_for, model_values, normal_btdf_rings, phi_at_kappa, profile_kappa,
+    scene_tally, shape_residuals, shape_rings,
+)
 from vsjax._sweep import _interval_from_parabola, fit_dataset
 from vsjax._synth import synthesize
 from vsjax._instrument import Goniometer
@@ -103,6 +108,31 @@ def model_values_at(scene, mu):
     return np.asarray(R), np.asarray(R_se)
 
 
+def test_shape_rings_are_the_forward_btdf_ring_means(sphere_data):
+    """The joint fit's BTDF rings (in the compiled objective) are the ring
+    means of `vsjax.forward`'s normal-incidence BTDF on the same stream, plus the
+    direct beam's share: the same walks, so equal to rounding."""
+    scene = build_scene(sphere_data, 560.0, photons=500, steps=400, gamma_fixed_hg=True, shape_plate="a")
+    mu, kappa, g = 0.1, 0.01, 0.7
+    f, err = eqx.filter_jit(shape_rings)(scene, mu, g, 1.5, kappa, jnp.asarray(500, jnp.int32))
+    gon = goniometer_for(sphere_data)
+    e = vsjax.forward(0.2, 1.495, mu, kappa, g, 1.5, 0.0, photons=SHAPE_PHOTONS * 500, steps=400, precision="float32",
+                      grid=gon.grid(), stream=SHAPE_STREAM)
+    A, delta, f_E, _ = normal_btdf_rings(sphere_data, "a", 560.0, gon)
+    np.testing.assert_allclose(np.asarray(f), A @ np.asarray(e.btdf, float).ravel() + delta * float(e.T_direct), rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(scene.shape.f_E), f_E)
+    assert np.all(np.asarray(err) > 0) and f_E.size >= 3
+    # the paper's scale factor is profiled out: a rescaled measurement has the same residuals
+    scaled = sphere_data.assign(BTDF=sphere_data["BTDF"] * 1.7)
+    other = build_scene(scaled, 560.0, photons=500, steps=400, gamma_fixed_hg=True, shape_plate="a")
+    np.testing.assert_allclose(np.asarray(shape_residuals(other.shape, f)), np.asarray(shape_residuals(scene.shape, f)),
+                               rtol=1e-9, atol=1e-12)
+    for bad, match in (("z", "not a plate"), (None, "normal-incidence BTDF")):
+        ds = sphere_data if bad else sphere_data.drop_vars("BTDF")
+        with pytest.raises(ValueError, match=match):
+            build_scene(ds, 560.0, photons=500, steps=400, shape_plate=bad or "a")
+
+
 def test_gamma_interval_from_a_parabola():
     grid = (1.5, 2.0, 2.5, 3.0, 3.5)
     a = 40.0
@@ -151,6 +181,25 @@ def test_round_trip_within_the_mc_uncertainty(sphere_data):
     assert fit.status == "converged" and np.isfinite(fit.phi)
 
 
+def test_gamma_search_on_thin_plates_finds_gamma():
+    """Plates of h/mu 2, 3, 5, where the normal-incidence BTDF shape feels Gamma
+    (the fit issue's numbers), Gamma 2.5, data without added noise: the search
+    (the BTDF shape joined to the inner fits) says Gamma is determined, its 68
+    percent half-width is below 0.5, and the truth lies within 3 of them."""
+    truth = dict(mu=0.1, kappa=0.01, g=0.7, gamma=2.5)
+    gon = Goniometer.from_points(np.arange(5.0, 90, 10.0), np.arange(30.0, 180, 60.0), incidence_deg=(0.0, 10.0, 20.0, 30.0, 45.0))
+    ds = synthesize(truth, [560.0], PLATES, goniometer=gon, brdf_incidences=(10.0, 20.0, 30.0, 45.0), btdf_incidences=(0.0,),
+                    photons=DATA_PHOTONS, steps=400, seed=2, precision="float32")
+    settings = FitSettings(photons=4000, photons_start=1000, steps=400, restarts=0, rtol=3e-3)
+    res = fit_dataset(ds, settings=settings, central_starts=1)
+    gs = json.loads(res.attrs["gamma_search"])
+    lo, hi = gs["interval"]
+    half = (hi - lo) / 2
+    assert gs["determined"] and half < 0.5, gs
+    assert abs(gs["gamma"] - truth["gamma"]) < 3 * half, gs
+    assert float(res["gamma"].values[0]) == gs["gamma"]
+
+
 def test_resume_skips_finished_wavelengths_and_ends_identically(sphere_data, tmp_path):
     kw = dict(gamma=1.5, settings=SMALL, central_starts=1, wavelengths=[560.0, 580.0])
     full = fit_dataset(sphere_data, out=str(tmp_path / "full.nc"), **kw)
@@ -190,6 +239,10 @@ def test_bad_fit_input_names_the_field(sphere_data):
         build_scene(sphere_data, 560.0, angles=(10.0, 70.0))
     with pytest.raises(ValueError, match="gamma"):
         fit_dataset(sphere_data, gamma=-1.0)
+    with pytest.raises(ValueError, match="joint_shape"):
+        fit_dataset(sphere_data, gamma=1.5, joint_shape="yes")
+    with pytest.raises(ValueError, match="shape_weight"):
+        build_scene(sphere_data, 560.0, shape_plate="a", shape_weight=0.0)
 
 
 # --- against an independent code: adding-doubling (iadpython) ----------------------

@@ -43,7 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from ._objective import Scene, model_values, phi, profile_kappa, residuals, scene_tally
+from ._objective import SHAPE_PHOTONS, Scene, joint_chi2, joint_residuals, model_values, phi, profile_kappa, residuals, scene_tally
 from ._phase import ghg_mean_cosine
 from ._slab import check_count, check_range
 
@@ -156,8 +156,8 @@ def _objective(theta, args):
     tally = scene_tally(scene, mu, g, gamma, photons)
     if method != "nelder-mead":
         kappa, _ = profile_kappa(scene, tally)
-    R, T, _, _ = model_values(scene, tally, kappa)
-    f = phi(scene, R, T)
+    r = joint_residuals(scene, tally, mu, kappa, g, gamma, photons)
+    f = jnp.sum(r * r)
     return jnp.where(jnp.isfinite(f), f, jnp.inf), kappa
 
 
@@ -203,6 +203,19 @@ def _evaluate(scene, mu, kappa, g, gamma, photons, profile: bool):
     return kappa, R, T, Rs, Ts, phi(scene, R, T), residuals(scene, R, T)
 
 
+@eqx.filter_jit
+def _joint_chi2(scene, mu, kappa, g, gamma, photons):
+    return joint_chi2(scene, scene_tally(scene, mu, g, gamma, photons), mu, kappa, g, gamma, photons)
+
+
+def fit_chi2(scene: Scene, fit: "PointFit", photons: int) -> tuple[float, int]:
+    """chi^2 of the scene's joint residuals at a fit (`_objective.joint_chi2`),
+    and the number of residuals."""
+    c = _joint_chi2(scene, *(jnp.asarray(getattr(fit, k)) for k in ("mu", "kappa", "g")), jnp.asarray(fit.gamma),
+                    jnp.asarray(photons, jnp.int32))
+    return float(c), 2 * len(scene.labels) + (0 if scene.shape is None else int(scene.shape.f_E.size))
+
+
 def evaluate(scene: Scene, mu, kappa, g, gamma, photons):
     """(kappa, R_T, T_T, R_stderr, T_stderr, Phi, residuals) at given parameters,
     one compiled call; `kappa=None` profiles it from the same walks."""
@@ -222,8 +235,7 @@ def _profiled_points(scene, gamma, photons, thetas):
         mu, _, g = _params(theta, "profile")
         tally = scene_tally(scene, mu, g, gamma, photons)
         kappa, _ = profile_kappa(scene, tally)
-        R, T, _, _ = model_values(scene, tally, kappa)
-        return residuals(scene, R, T), kappa
+        return joint_residuals(scene, tally, mu, kappa, g, gamma, photons), kappa
 
     r, kappa = jax.lax.map(one, thetas)
     return r, kappa, jnp.sum(r * r, axis=1)
@@ -327,7 +339,10 @@ def sized(scene: Scene, photons: int) -> Scene:
     """The scene compiled for `photons` photons per configuration: the walk has
     as many lanes as photons (up to its lane cap), so a stage with fewer photons
     runs narrower (one more compilation, several times cheaper per evaluation)."""
-    return eqx.tree_at(lambda s: s.config.n_photons, scene, int(photons))
+    scene = eqx.tree_at(lambda s: s.config.n_photons, scene, int(photons))
+    if scene.shape is not None:
+        scene = eqx.tree_at(lambda s: s.shape.config.n_photons, scene, SHAPE_PHOTONS * int(photons))
+    return scene
 
 
 def fit_wavelength(

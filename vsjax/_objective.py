@@ -20,6 +20,11 @@ Protocol
 - `phi(scene, R_T, T_T)`:  Phi = sum w {[R_T/R_E - 1]^2 + [T_T/T_E - 1]^2}.
 - `profile_kappa(scene, tally)`: the kappa that minimises Phi for those walks,
   so the search over (mu, g) is two-dimensional and kappa is almost free.
+- A joint fit (`build_scene(shape_plate=p)`, `Shape`): plate p's
+  normal-incidence BTDF, as theta-ring means with the paper's scale factor
+  profiled out, joins the residual vector (`joint_residuals`: the integrals',
+  then one per ring) and the chi^2 of the Gamma search (`joint_chi2`).  Phi
+  itself stays the paper's (integrals only), so it compares across scenes.
 
 Sources of R_E, T_E (``source``):
 
@@ -49,7 +54,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array, lax
 
-from ._estimate import integrals
+from ._estimate import estimate, integrals
 from ._instrument import Goniometer
 from ._interface import AbstractFace, Smooth
 from ._phase import GeneralizedHG, HenyeyGreenstein
@@ -65,6 +70,12 @@ PAPER_WEIGHTS = {45.0: 0.5}
 _LOGIT_LO, _LOGIT_HI = -16.0, 9.2
 _KAPPA_GRID = 64
 _GOLDEN_STEPS = 40
+# the shape plate's walks: a stream apart from the configurations' (0 .. C-1),
+# with SHAPE_PHOTONS times the configurations' photons: the rings' MC error is
+# larger than the integrals' (measured: 1-3 percent per ring at 2e4 photons on a
+# plate of h/mu = 2), and a thin plate's walks are short, so this costs little
+SHAPE_STREAM = 2**30
+SHAPE_PHOTONS = 8
 
 
 class Scene(eqx.Module):
@@ -84,6 +95,28 @@ class Scene(eqx.Module):
     delta_T: Array  # (C,) bool: the direct beam's bin is measured
     phase_hg: bool = eqx.field(static=True)  # Gamma fixed at 3/2: the cheaper sampler
     labels: tuple = eqx.field(static=True)  # ((plate, incidence_deg), ...)
+    shape: "Shape | None" = None  # a BTDF shape fitted jointly (`build_scene(shape_plate=...)`)
+
+
+class Shape(eqx.Module):
+    """The normal-incidence BTDF of one plate as ring means (the distribution is
+    azimuth-averaged there, design.md), compared with the model's up to the
+    paper's per-distribution scale factor: the shape residuals a joint fit adds
+    to the integrals' (`shape_residuals`).
+
+    Why: a thin plate's BTDF shape pins Gamma, but the integrals alone leave a
+    valley in (mu, g) along which inner fits wander, and that moves the shape
+    more than Gamma does; with the shape in the residual vector the valley is
+    pinned too."""
+
+    config: Walk  # the goniometer's grid, no azimuth (normal incidence)
+    thickness: Array  # () mm
+    ring_weights: Array  # (rings, n_theta * n_phi): measured bins' projected solid angle, rows summing to 1
+    delta: Array  # (rings,): per unit T_direct, the direct beam's share of each ring mean
+    f_E: Array  # (rings,) measured ring means
+    rel: Array  # (rings,) their relative uncertainty
+    weight: float = eqx.field(static=True)  # of each ring's residual, as w of an integral
+    plate: str = eqx.field(static=True)
 
 
 def _phase(scene: Scene, g, gamma):
@@ -113,6 +146,33 @@ def scene_tally(scene: Scene, mu, g, gamma, photons) -> WalkTally:
     return lax.map(one, mapped + (scene.measured,))
 
 
+def shape_rings(scene: Scene, mu, g, gamma, kappa, photons) -> tuple[Array, Array]:
+    """The model's ring means of the shape plate's normal-incidence BTDF and
+    their standard errors, at (mu, kappa, g, gamma), from SHAPE_PHOTONS x
+    `photons` walks on their own stream (`SHAPE_STREAM`)."""
+    shape = scene.shape
+    dtype = shape.config.dtype
+    tau = (shape.thickness / mu).astype(dtype)
+    phase = HenyeyGreenstein(jnp.asarray(g, dtype)) if scene.phase_hg else GeneralizedHG(
+        jnp.asarray(g, dtype), jnp.asarray(gamma, dtype))
+    key = jax.random.fold_in(scene.key, SHAPE_STREAM)
+    tally = walk(shape.config, tau, scene.n.astype(dtype), jnp.ones((), dtype), phase, key, jnp.asarray(kappa, dtype),
+                 SHAPE_PHOTONS * jnp.asarray(photons, jnp.int32))
+    e = estimate(tally, jnp.asarray(kappa, dtype), shape.config)
+    A = shape.ring_weights
+    dt = shape.f_E.dtype
+    f = A @ e.btdf.reshape(-1).astype(dt) + shape.delta * e.T_direct.astype(dt)
+    err = jnp.sqrt(A @ (e.btdf_stderr.reshape(-1).astype(dt) ** 2))
+    return f, err
+
+
+def shape_residuals(shape: Shape, f_T) -> Array:
+    """sqrt(weight) (s f_T / f_E - 1) per ring, the scale factor s profiled out."""
+    x = f_T / shape.f_E
+    s = jnp.sum(x) / jnp.maximum(jnp.sum(x * x), 1e-300)
+    return math.sqrt(shape.weight) * (s * x - 1)
+
+
 def model_values(scene: Scene, tally: WalkTally, kappa) -> tuple[Array, Array, Array, Array]:
     """(R_T, T_T, R_stderr, T_stderr), each (C,), as the instrument reports them."""
     out = jax.vmap(lambda t: integrals(t, kappa))(tally)
@@ -128,6 +188,31 @@ def residuals(scene: Scene, R_T, T_T) -> Array:
     s = jnp.sqrt(scene.weight)
     dt = scene.R_E.dtype  # the data's precision, whatever the walk's
     return jnp.concatenate([s * (R_T.astype(dt) / scene.R_E - 1), s * (T_T.astype(dt) / scene.T_E - 1)])
+
+
+def joint_residuals(scene: Scene, tally: WalkTally, mu, kappa, g, gamma, photons) -> Array:
+    """The integrals' residuals (`residuals`), then the shape's where the scene
+    has one (`shape_residuals`)."""
+    R, T, _, _ = model_values(scene, tally, kappa)
+    r = residuals(scene, R, T)
+    if scene.shape is None:
+        return r
+    f, _ = shape_rings(scene, mu, g, gamma, kappa, photons)
+    return jnp.concatenate([r, shape_residuals(scene.shape, f).astype(r.dtype)])
+
+
+def joint_chi2(scene: Scene, tally: WalkTally, mu, kappa, g, gamma, photons) -> Array:
+    """chi^2 of the joint residuals (`joint_residuals`), each over its declared
+    relative uncertainty and the model's relative MC error in quadrature."""
+    R, T, Rs, Ts = model_values(scene, tally, kappa)
+    r = residuals(scene, R, T)
+    mc = jnp.concatenate([Rs / R, Ts / T]).astype(r.dtype)
+    chi2 = jnp.sum(r * r / (scene.rel_uncertainty**2 + mc**2))
+    if scene.shape is None:
+        return chi2
+    f, err = shape_rings(scene, mu, g, gamma, kappa, photons)
+    rs = shape_residuals(scene.shape, f)
+    return chi2 + jnp.sum(rs * rs / (scene.shape.rel**2 + (err / f) ** 2))
 
 
 def phi(scene: Scene, R_T, T_T) -> Array:
@@ -226,6 +311,48 @@ def measured_integrals(ds, plate, wavelength_nm, incidence_deg, gon: Goniometer 
     return out[0], out[2], out[1], out[3]
 
 
+def normal_btdf_rings(ds, plate, wavelength_nm: float, gon: Goniometer):
+    """The measured normal-incidence BTDF of `plate` as ring means over the bins
+    that hold data and that the instrument measures: (A, delta, f_E, rel) with
+    A (rings, n_theta * n_phi) the averaging weights (projected solid angle),
+    delta the direct beam's share per unit T_direct (spread over its polar cap,
+    as `synthesize` puts it), f_E and rel the rings' values and relative
+    uncertainties."""
+    sel = dict(plate=plate, wavelength_nm=float(wavelength_nm), incidence_deg=0.0)
+    f = np.asarray(ds["BTDF"].sel(sel).values, float)
+    acc = float(ds.attrs.get("declared_rel_accuracy", 0.07))
+    rel = np.full_like(f, acc)
+    if "BTDF_rel_uncertainty" in ds.data_vars:
+        r = np.asarray(ds["BTDF_rel_uncertainty"].sel(sel).values, float)
+        rel = np.where(np.isfinite(r), r, acc)
+    mask = np.isfinite(f) & gon.mask("BTDF", 0.0)
+    omega = gon.projected_solid_angle()
+    w = np.where(mask, omega, 0.0)
+    rings = np.flatnonzero(w.sum(axis=1) > 0)
+    nt, nphi = w.shape
+    A = np.zeros((rings.size, nt * nphi))
+    it, _ = gon.delta_bin(0.0)
+    delta = np.zeros(rings.size)
+    for j, t in enumerate(rings):
+        A[j, t * nphi:(t + 1) * nphi] = w[t] / w[t].sum()
+        if t == it:
+            delta[j] = 1 / omega[it].sum()
+    return A, delta, A @ np.where(mask, f, 0.0).ravel(), A @ np.where(mask, rel, 0.0).ravel()
+
+
+def shape_unusable(ds, plate, wavelength_nm: float) -> str | None:
+    """Why `plate`'s normal-incidence BTDF at that wavelength cannot serve as a
+    `Shape` (None if it can)."""
+    if str(plate) not in [str(p) for p in ds["plate"].values]:
+        return "not a plate of the dataset"
+    if not _has(ds, "BTDF") or 0.0 not in set(np.asarray(ds["incidence_deg"].values, float)):
+        return "the dataset has no normal-incidence BTDF"
+    _, _, f_E, _ = normal_btdf_rings(ds, plate, wavelength_nm, goniometer_for(ds))
+    if f_E.size < 3 or not np.all(np.isfinite(f_E) & (f_E > 0)):
+        return f"its normal-incidence BTDF at {float(wavelength_nm):g} nm has fewer than 3 measured rings"
+    return None
+
+
 def build_scene(
     ds,
     wavelength_nm: float,
@@ -243,9 +370,13 @@ def build_scene(
     lanes: int = 16384,
     front: AbstractFace = Smooth(),
     back: AbstractFace = Smooth(),
+    shape_plate: str | None = None,
+    shape_weight: float = 1.0,
 ) -> Scene:
     """The Scene of one wavelength of dataset `ds` (plates x `angles` where the
-    data have values; `weights` per angle, default the paper's w(45) = 1/2)."""
+    data have values; `weights` per angle, default the paper's w(45) = 1/2).
+    `shape_plate`: that plate's normal-incidence BTDF shape joins the fit
+    (`Shape`), each ring with weight `shape_weight`."""
     from ._dataset import host_index
 
     check_count("photons", photons)
@@ -315,9 +446,23 @@ def build_scene(
         precision=precision, front=front, back=back,
     )
     f64 = lambda x: jnp.asarray(np.asarray(x, float))
+    shape = None
+    if shape_plate is not None:
+        check_range("shape_weight", shape_weight, 0, low_open=True)
+        why = shape_unusable(ds, shape_plate, wl)
+        if why:
+            raise ValueError(f"shape_plate = {shape_plate!r}: {why}")
+        A, delta, f_E, rel_rings = normal_btdf_rings(ds, shape_plate, wl, gon)
+        shape = Shape(
+            config=Walk(n_photons=SHAPE_PHOTONS * int(photons), n_steps=int(steps), lanes=int(lanes), grid=gon.grid(), track_azimuth=False,
+                        precision=precision, front=front, back=back),
+            thickness=f64(float(ds["thickness_mm"].sel(plate=shape_plate))), ring_weights=f64(A), delta=f64(delta),
+            f_E=f64(f_E), rel=f64(rel_rings), weight=float(shape_weight), plate=str(shape_plate),
+        )
     return Scene(
         config=config, thickness=f64(h_), n=f64(n), nu_in=f64(nu_), key=jax.random.key(seed),
         R_E=f64(RE), T_E=f64(TE), weight=f64(w_), rel_uncertainty=f64(uR + uT),
         measured=None if source == "sphere" else jnp.asarray(np.stack(masks)),
         delta_R=jnp.asarray(dR), delta_T=jnp.asarray(dT), phase_hg=bool(gamma_fixed_hg), labels=tuple(labels),
+        shape=shape,
     )

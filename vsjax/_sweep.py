@@ -7,16 +7,28 @@ per wavelength), written to `out` after every wavelength and resumed from it.
    (560 nm), inner fits of (mu, kappa, g) on a grid of Gamma values (each
    warm-started from the previous one with g moved to keep the mean cosine),
    then for each the normal-incidence BTDF of the thinnest plate against the
-   measured one: chi^2 over the measured points, with the per-distribution
+   measured one: chi^2 over its theta rings, with the per-distribution
    scale factor of the paper profiled out (so only the shape counts) and
    sigma^2 = (accuracy x model)^2 + (model's MC standard error)^2.  The
-   parabola through the lowest chi^2 and its two neighbours, one more inner fit
-   at its vertex, and the parabola again give the minimum and the interval
+   parabola through the lowest chi^2 and its two neighbours, two more inner
+   fits a quarter grid step either side of its vertex, and the parabola again
+   give the minimum and the interval
    where chi^2 rises by 1 (68 percent for one parameter; by chi2_min/dof where
    that exceeds 1, the errors scaled to the misfit).  If the parabola does not
    open upwards or the interval reaches the ends of the grid, the data do not pin
    Gamma: the result says so (`gamma_determined = False`, the interval is the
    whole grid) and only the mean cosine is meaningful.
+   With `joint_shape` (by default when that plate is optically thin,
+   `JOINT_MAX_TAU`) that plate's BTDF shape also joins every
+   inner fit and the sweep's fits, where it was measured (`_objective.Shape`),
+   and the chi^2 on the Gamma grid is that of the joint residuals (integrals
+   and rings, `_objective.joint_chi2`) at each inner optimum: the profile of
+   the objective the inner fits minimise.  Why: the integrals alone leave a
+   valley in (mu, g) along which the fits wander, and on a thin plate that
+   moves the BTDF shape more than Gamma does (measured: Gamma 2.77 for 2.4);
+   and a criterion other than the minimised objective, evaluated where a fit
+   stopped, changes to first order with where in the flat valley it stopped,
+   while the minimum of the objective changes only to second order.
 2. Sweep: the central wavelength first (several starts; distinct minima are
    recorded), then outwards in both directions, each wavelength warm-started
    from its finished neighbour.  Where the warm-started fit is much worse than
@@ -45,15 +57,23 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._estimate import forward
-from ._fit import DEFAULT_START, FitSettings, PointFit, fit_wavelength
+from ._fit import DEFAULT_START, FitSettings, PointFit, fit_chi2, fit_wavelength
 from ._interface import AbstractFace, Smooth
-from ._objective import PAPER_ANGLES, build_scene, goniometer_for
+from ._objective import PAPER_ANGLES, build_scene, goniometer_for, normal_btdf_rings, shape_unusable
 from ._phase import ghg_g_for_mean_cosine
 from ._synth import face_spec
 from ._version import __version__
 
 GAMMA_GRID = (1.5, 2.0, 2.5, 3.0, 3.5)
 SUSPICIOUS = 3.0
+# joint_shape="auto": the thinnest plate's BTDF shape joins the fits when its
+# h/mu is at most this.  Measured (noise-free round trips, paper plates plus
+# one of h/mu 2): with it Gamma 2.39 for 2.4 and mu +1.2 percent, without
+# 2.77 and -15 percent; on the paper's plates alone (h/mu 8 and more) the
+# shape carries little (BTDF shape change below 1.3 percent over Gamma
+# 1.5-3.5 at h/mu 13) and its rings' MC noise moved a fit further along the
+# valley (mu -53 against -38 percent), at 30 percent more cost per evaluation
+JOINT_MAX_TAU = 6.0
 # two fits are the same minimum when their parameters agree this well (relative)
 SAME_MINIMUM = 0.02
 
@@ -65,48 +85,31 @@ class GammaSearch:
     determined: bool
     grid: tuple[float, ...]
     chi2: tuple[float, ...]
-    points: int  # measured theta rings of the BTDF in chi^2
+    points: int  # residuals in chi^2 (BTDF rings; with joint_shape also the integrals)
     note: str
 
 
-def _btdf_normal(ds, plate, wl):
-    """Measured BTDF at normal incidence (n_theta, n_phi) and its relative uncertainty."""
-    f = np.asarray(ds["BTDF"].sel(plate=plate, wavelength_nm=wl, incidence_deg=0.0).values, float)
-    acc = float(ds.attrs.get("declared_rel_accuracy", 0.07))
-    rel = np.full_like(f, acc)
-    if "BTDF_rel_uncertainty" in ds.data_vars:
-        r = np.asarray(ds["BTDF_rel_uncertainty"].sel(plate=plate, wavelength_nm=wl, incidence_deg=0.0).values, float)
-        rel = np.where(np.isfinite(r), r, acc)
-    return f, rel
+def thinnest_plate(ds) -> str:
+    return str(ds["plate"].values[int(np.argmin(ds["thickness_mm"].values))])
 
 
 def btdf_chi2(ds, plate, wl, fit: PointFit, n, settings: FitSettings, front, back) -> tuple[float, int]:
-    """chi^2 of the normal-incidence BTDF shape of `plate` at the fitted parameters."""
+    """chi^2 of the normal-incidence BTDF shape of `plate` at the fitted
+    parameters, ring by ring (`normal_btdf_rings`), with 4x the fit's photons."""
     gon = goniometer_for(ds)
-    f_E, rel = _btdf_normal(ds, plate, wl)
-    mask = np.isfinite(f_E) & gon.mask("BTDF", 0.0)
+    A, delta, fE, r = normal_btdf_rings(ds, plate, wl, gon)
     e = forward(
         float(ds["thickness_mm"].sel(plate=plate)), n, fit.mu, fit.kappa, fit.g, fit.gamma, 0.0,
         photons=settings.photons * 4, steps=settings.steps, seed=settings.seed, precision=settings.precision,
         grid=gon.grid(), front=front, back=back,
     )
-    f_T, err = np.asarray(e.btdf, float), np.asarray(e.btdf_stderr, float)
-    omega = gon.projected_solid_angle()
-    it, _ = gon.delta_bin(0.0)
-    f_T = f_T.copy()
-    f_T[it] += float(e.T_direct) / omega[it].sum()
-    # at normal incidence the distribution is azimuth-averaged (design.md): the
-    # phi points of one theta ring are one measurement, so compare rings
-    w_ring = np.where(mask, omega, 0.0)
-    rings = w_ring.sum(axis=1) > 0
-    ring = lambda x: np.sum(np.where(mask, x, 0.0) * w_ring, axis=1)[rings] / w_ring.sum(axis=1)[rings]
-    fT, fE, r = ring(f_T), ring(f_E), ring(rel)
-    s_mc = np.sqrt(ring(err**2))  # the model's ring error (bins of one ring are one tally)
+    fT = A @ np.asarray(e.btdf, float).ravel() + delta * float(e.T_direct)
+    s_mc = np.sqrt(A @ np.asarray(e.btdf_stderr, float).ravel() ** 2)  # the model's ring error
     # the scale factor that best matches the shapes (weights 1/(rel f_T)^2)
     w = 1 / np.maximum(r * fT, 1e-300) ** 2
     s = float(np.sum(w * fT * fE) / np.sum(w * fT * fT))
     sigma2 = (r * s * fT) ** 2 + (s * s_mc) ** 2
-    return float(np.sum((s * fT - fE) ** 2 / sigma2)), int(rings.sum())
+    return float(np.sum((s * fT - fE) ** 2 / sigma2)), int(fE.size)
 
 
 def _interval_from_parabola(grid, chi2, dof: int | None = None):
@@ -145,13 +148,17 @@ def search_gamma(ds, wl, scene_for, start, settings: FitSettings, n, front, back
     """Gamma at wavelength `wl` (see the module docstring); returns (GammaSearch,
     fits).  `warm`: `start` is a neighbour's optimum (every later Gamma is
     warm-started from the previous one anyway)."""
-    thinnest = str(ds["plate"].values[int(np.argmin(ds["thickness_mm"].values))])
+    thinnest = thinnest_plate(ds)
     fits, chi2, points = [], [], 0
 
     def fit_at(gamma, cur, warm_start):
         nonlocal points
-        fit = fit_wavelength(scene_for(gamma), gamma, cur, settings, warm=warm_start)
-        c, points = btdf_chi2(ds, thinnest, wl, fit, n, settings, front, back)
+        scene = scene_for(gamma)
+        fit = fit_wavelength(scene, gamma, cur, settings, warm=warm_start)
+        if scene.shape is None:  # the paper's criterion
+            c, points = btdf_chi2(ds, thinnest, wl, fit, n, settings, front, back)
+        else:  # the profile of the joint objective (see the module docstring)
+            c, points = fit_chi2(scene, fit, settings.photons)
         fits.append(fit)
         chi2.append(c)
         if progress:
@@ -164,12 +171,15 @@ def search_gamma(ds, wl, scene_for, start, settings: FitSettings, n, front, back
     for gamma in grid:
         fit_at(gamma, keeping_mean_cosine(fits[-1], gamma) if fits else dict(start), warm or bool(fits))
     best, interval, determined, note = _interval_from_parabola(grid, chi2, points)
-    if determined and min(abs(best - x) for x in grid) > 0.02 * best:
-        # one more inner fit at the vertex: the parabola then runs through it
-        # and its nearest neighbours, so the coarse grid's shape error shrinks
+    if determined:
+        # two more inner fits, a quarter of the grid step either side of the
+        # vertex: the parabola then runs through nearer points, so the coarse
+        # grid's shape error (chi^2 is not symmetric about its minimum) shrinks
+        h = 0.25 * float(np.min(np.diff(np.sort(np.asarray(grid, float)))))
         near = fits[int(np.argmin([abs(x - best) for x in grid]))]
-        fit_at(best, keeping_mean_cosine(near, best), True)
-        grid = (*grid, best)
+        for x in (best - h, best + h):
+            fit_at(x, keeping_mean_cosine(near, x), True)
+        grid = (*grid, best - h, best + h)
         best, interval, determined, note = _interval_from_parabola(grid, chi2, points)
     return GammaSearch(best, interval, determined, tuple(grid), tuple(chi2), points, note), fits
 
@@ -307,6 +317,7 @@ def fit_dataset(
     back: AbstractFace = Smooth(),
     start: dict | None = None,
     central_starts: int = 3,
+    joint_shape: bool | str = "auto",
     out: str | None = None,
     progress: Callable[[str], None] | None = None,
     on_wavelength: Callable[[int, float], None] | None = None,
@@ -319,7 +330,11 @@ def fit_dataset(
     (nm); `angles`, `weights`, `plates`, `source` as in `build_scene`; `n`
     overrides the dataset's host index; the faces; `start` {mu, kappa, g};
     `central_starts` how many starts at the first wavelength (to find distinct
-    minima); `out` the result file (netCDF; resumed if it exists); `progress(msg)` and
+    minima); `joint_shape`: True, every fit includes the thinnest plate's
+    normal-incidence BTDF shape where it was measured (`_objective.Shape`);
+    "auto" (default), so only if that plate's h/mu at the start's mu is at
+    most `JOINT_MAX_TAU`; `out` the result file (netCDF; resumed if it
+    exists); `progress(msg)` and
     `on_wavelength(k, nm)` callbacks (after the k-th finished wavelength).
 
     **Returns:** the result as an `xarray.Dataset`.
@@ -336,9 +351,17 @@ def fit_dataset(
             raise ValueError(f"wavelengths: {missing} nm not in the dataset ({wl_all.min():g}-{wl_all.max():g} nm)")
     if gamma is not None and not (gamma > 0):
         raise ValueError(f"gamma = {gamma!r} must be > 0")
+    if joint_shape not in (True, False, "auto"):
+        raise ValueError(f"joint_shape = {joint_shape!r} must be True, False or 'auto'")
+    base = {**DEFAULT_START, **(start or {})}
+    thin = thinnest_plate(ds)
+    joint = joint_shape is True or (
+        joint_shape == "auto" and float(ds["thickness_mm"].sel(plate=thin)) / base["mu"] <= JOINT_MAX_TAU
+    )
     record = dict(
         fit=dataclasses.asdict(settings), gamma=gamma, gamma_grid=list(gamma_grid),
-        per_wavelength_gamma=per_wavelength_gamma, start_nm=start_nm, central_starts=central_starts, angles=[float(a) for a in angles],
+        per_wavelength_gamma=per_wavelength_gamma, start_nm=start_nm, central_starts=central_starts, joint_shape=joint_shape,
+        shape_plate=thin if joint else None, angles=[float(a) for a in angles],
         weights=weights, plates=None if plates is None else [str(p) for p in plates], source=source, n=n,
         front=face_spec(front), back=face_spec(back), start=start, wavelengths=wl.tolist(), vsjax_version=__version__,
     )
@@ -347,15 +370,17 @@ def fit_dataset(
     done, gamma_search = _load_done(out, digest)
     if progress and done:
         progress(f"resuming: {len(done)} of {wl.size} wavelengths already fitted")
-    base = {**DEFAULT_START, **(start or {})}
     finished = len(done)
 
-    def scene_at(w, g_value):
+    def scene_at(w, g_value, shape_plate=None):
         return build_scene(
             ds, w, gamma_fixed_hg=(g_value == 1.5), angles=angles, weights=weights, plates=plates, source=source, n=n,
             photons=settings.photons, steps=settings.steps, seed=settings.seed, precision=settings.precision,
-            front=front, back=back,
+            front=front, back=back, shape_plate=shape_plate,
         )
+
+    def shape_at(w):  # the thinnest plate's BTDF shape joins the fits where it was measured
+        return thin if joint and shape_unusable(ds, thin, w) is None else None
 
     for i, j in _order(wl, start_nm):
         w = float(wl[i])
@@ -371,7 +396,7 @@ def fit_dataset(
         if gamma is None and (per_wavelength_gamma or gamma_search is None):
             warm = base if neighbour is None else dict(mu=neighbour.mu, kappa=neighbour.kappa, g=neighbour.g)
             gs, _ = search_gamma(
-                ds, w, lambda gm: scene_at(w, gm), warm, settings, n_w, front, back, gamma_grid, progress,
+                ds, w, lambda gm: scene_at(w, gm, shape_at(w)), warm, settings, n_w, front, back, gamma_grid, progress,
                 warm=neighbour is not None,
             )
             if not per_wavelength_gamma:
@@ -381,7 +406,7 @@ def fit_dataset(
         elif gamma is None:
             g_here = gamma_search.gamma
             meta["gamma_interval"] = gamma_search.interval
-        scene = scene_at(w, g_here)
+        scene = scene_at(w, g_here, shape_at(w))
         if neighbour is None:
             starts = [base, dict(base, mu=base["mu"] * 2, g=base["g"] - 0.15), dict(base, mu=base["mu"] / 2, g=min(base["g"] + 0.15, 0.95))]
             starts = starts[: max(central_starts, 1)]

@@ -293,7 +293,8 @@ def _run_fit(ds, args, out):
             ds, gamma=args.gamma, gamma_grid=_gamma_grid(args) if args.gamma is None else GAMMA_GRID,
             per_wavelength_gamma=args.per_wavelength_gamma, settings=_fit_settings(args), wavelengths=wl,
             source=args.source, n=args.n, front=_surface(args.front, "front"), back=_surface(args.back, "back"),
-            out=out, progress=log, on_wavelength=(lambda k, w: bar.update(k - bar.n)) if bar else None,
+            joint_shape=_JOINT[args.joint_shape], out=out, progress=log,
+            on_wavelength=(lambda k, w: bar.update(k - bar.n)) if bar else None,
         )
     except ValueError as err:
         raise UsageError(str(err)) from None
@@ -403,6 +404,9 @@ def _relief(args) -> int:
     return 0
 
 
+_JOINT = {"auto": "auto", "on": True, "off": False}
+
+
 def _add_fit_options(p, preset_default: str, wavelengths=None, gamma_grid="1.5,2,2.5,3,3.5", face="smooth"):
     from ._fit import FIT_PRESETS, METHODS
 
@@ -412,6 +416,8 @@ def _add_fit_options(p, preset_default: str, wavelengths=None, gamma_grid="1.5,2
     p.add_argument("--n", type=float, help="host index (>= 1); default: from the dataset")
     p.add_argument("--wavelengths", default=wavelengths, help="subset: LOW:HIGH:STEP or a comma-separated list (nm)")
     p.add_argument("--source", choices=("auto", "sphere", "goniometer"), default="auto", help="where R_E, T_E come from")
+    p.add_argument("--joint-shape", choices=("auto", "on", "off"), default="auto",
+                   help="fit the thinnest plate's normal-incidence BTDF shape with the integrals (auto: if h/mu <= 6)")
     p.add_argument("--front", default=face, help="front face of every plate: smooth, beckmann:A, ggx:A, table:FILE")
     p.add_argument("--back", default=face, help="back face of every plate")
     p.add_argument("--preset", choices=sorted(FIT_PRESETS), default=preset_default, help="speed/accuracy (see README)")
