@@ -334,6 +334,42 @@ def _gauss_newton(scene, gamma, photons, theta, settings, max_iterations=10):
 
 _MAX_STEP = 0.3  # a trust region: at most a factor e^0.3 in mu per iteration
 
+# offsets along the valley (`_along_valley`) in (log mu, atanh g); +-0.75 spans
+# a factor 2 in mu either way
+_VALLEY_OFFSETS = np.array([[-0.75, -0.5, -0.25], [0.25, 0.5, 0.75]])
+
+
+def _along_valley(scene, gamma, photons, theta, f0, J, Rs, Ts, kappa):
+    """A move along the direction the data pin least, or None.
+
+    NOTE: along that direction a secant step of FD_STEP moves the residuals by
+    less than the jitter of the common-random-number surface, so Gauss-Newton
+    can stop far along the valley (measured: set mu 0.2, kappa 1e-4, g 0.5,
+    Gamma 3.5 on the paper's plates, 1e5 photons: mu -44 percent with Phi
+    3.2e-4 against 1.8e-4 at the truth).  Phi at six points along the weakest
+    direction of the final Jacobian, with f0 at theta, gives a least-squares
+    parabola over the jitter; its vertex is taken only if Phi there, evaluated,
+    is below f0.  Returns (theta or None, evaluations)."""
+    mu, g = math.exp(theta[0]), math.tanh(theta[1])
+    v = np.asarray(_uncertainty(scene, J, Rs, Ts, mu, kappa, g, gamma)["weakest"])
+    d = np.array([v[0], v[2]])  # kappa follows by the profile
+    if np.linalg.norm(d) < 0.3:  # the weak direction is kappa's own
+        return None, 0
+    d = d / np.linalg.norm(d)
+    g_, p_ = jnp.asarray(gamma, float), jnp.asarray(photons, jnp.int32)
+    # three points per call: the compiled shape of Gauss-Newton's calls
+    lo, hi = (np.asarray(_profiled_points(scene, g_, p_, jnp.asarray(theta + row[:, None] * d))[2], float)
+              for row in _VALLEY_OFFSETS)
+    t = np.concatenate([_VALLEY_OFFSETS[0], [0.0], _VALLEY_OFFSETS[1]])
+    a, b, _ = np.polyfit(t, np.concatenate([lo, [f0], hi]), 2)
+    if not a > 0:
+        return None, 6
+    tv = float(np.clip(-b / (2 * a), t[0], t[-1]))
+    pts = theta + np.array([tv - 0.05, tv, tv + 0.05])[:, None] * d
+    fv = np.asarray(_profiled_points(scene, g_, p_, jnp.asarray(pts))[2], float)
+    i = int(np.argmin(fv))
+    return (pts[i] if fv[i] < f0 else None), 9
+
 
 def sized(scene: Scene, photons: int) -> Scene:
     """The scene compiled for `photons` photons per configuration: the walk has
@@ -374,9 +410,18 @@ def fit_wavelength(
     mu, kappa, g = (None if v is None else float(v) for v in _params(jnp.asarray(theta), m))
     theta2 = np.array([math.log(mu), math.atanh(g)])
     kappa, (R, T, Rs, Ts), J = _linearized(scene, gamma, settings.photons, theta2, kappa)
+    evaluations += 5
+    if m == "gauss-newton":
+        moved, ev = _along_valley(scene, gamma, settings.photons, theta2, f, J, Rs, Ts, kappa)
+        evaluations += ev
+        stages.append(dict(photons=settings.photons, step="valley", evaluations=ev, moved=moved is not None))
+        if moved is not None:
+            theta2 = moved
+            kappa, (R, T, Rs, Ts), J = _linearized(scene, gamma, settings.photons, theta2)
+            evaluations += 5
     f, r = (np.asarray(x, float) for x in (phi(scene, R, T), residuals(scene, R, T)))
     values = (kappa, R, T, Rs, Ts, float(f), r)
-    return _finish(scene, gamma, theta2, values, J, status, evaluations + 5, stages, t0)
+    return _finish(scene, gamma, theta2, values, J, status, evaluations, stages, t0)
 
 
 def _simplex_stages(scene, gamma, theta, settings, stages):
