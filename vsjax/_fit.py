@@ -5,7 +5,9 @@ Protocol: `fit_wavelength(scene, gamma, start, settings)` -> `PointFit`.
 Methods (`FitSettings.method`):
 
 - ``"gauss-newton"`` (default): Gauss-Newton on the residual vector over
-  (log mu, atanh g), kappa profiled, with a secant Jacobian (`_gauss_newton`).
+  (log mu, atanh g), kappa profiled, with a secant Jacobian (`_gauss_newton`),
+  then a parabola of Phi along the direction the data pin least
+  (`_along_valley`), which the secant cannot see through the MC jitter.
 - ``"profile"``: Nelder-Mead over (log mu, atanh g) with kappa profiled
   out: for each (mu, g) the walks are run once and the kappa that minimises Phi
   is found from the same counts (`_objective.profile_kappa`), a 2-D search.

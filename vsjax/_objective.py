@@ -12,8 +12,8 @@ Protocol
   random numbers across parameter values (the walks of a configuration depend
   on (mu, g, gamma) only, so Phi is smooth), independent ones across
   configurations: with one key for all, the MC errors of all plates and angles
-  were coherent (R +0.5 percent in every one, T -0.5 percent), which looks like
-  a parameter change and moved noise-free fits by up to 48 percent in mu.
+  were coherent (at the truth R +0.5 percent in every one, T -0.5 percent),
+  and a coherent error looks like a parameter change.
 - `model_values(scene, tally, kappa)`: R_T, T_T of every configuration as the
   instrument reports them, for any kappa, from the same walks (the counts by
   interaction number; `_estimate.py`).
