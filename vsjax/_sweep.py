@@ -18,9 +18,9 @@ per wavelength), written to `out` after every wavelength and resumed from it.
    open upwards or the interval reaches the ends of the grid, the data do not pin
    Gamma: the result says so (`gamma_determined = False`, the interval is the
    whole grid) and only the mean cosine is meaningful.
-   With `joint_shape` (by default when that plate is optically thin,
-   `JOINT_MAX_TAU`) that plate's BTDF shape also joins every
-   inner fit and the sweep's fits, where it was measured (`_objective.Shape`),
+   With `joint_shape` (by default in the search, and in the sweep's fits
+   when that plate is optically thin, `JOINT_MAX_TAU`) that plate's BTDF shape
+   also joins the inner fits, where it was measured (`_objective.Shape`),
    and the chi^2 on the Gamma grid is that of the joint residuals (integrals
    and rings, `_objective.joint_chi2`) at each inner optimum: the profile of
    the objective the inner fits minimise.  Why: the integrals alone leave a
@@ -66,8 +66,11 @@ from ._version import __version__
 
 GAMMA_GRID = (1.5, 2.0, 2.5, 3.0, 3.5)
 SUSPICIOUS = 3.0
-# joint_shape="auto": the thinnest plate's BTDF shape joins the fits when its
-# h/mu is at most this.  Measured (noise-free round trips, paper plates plus
+# joint_shape="auto": the thinnest plate's BTDF shape joins the Gamma search
+# always (measured on the paper's plates: with the paper's BTDF chi^2 at
+# integrals-only fits the search reported Gamma 1.99 in [1.87, 2.10] for 2.4,
+# the jitter of where the inner fits stopped taken for information), and the
+# other fits when that plate's h/mu is at most this.  Measured (noise-free round trips, paper plates plus
 # one of h/mu 2): with it Gamma 2.39 for 2.4 and mu +1.2 percent, without
 # 2.77 and -15 percent; on the paper's plates alone (h/mu 8 and more) the
 # shape carries little (BTDF shape change below 1.3 percent over Gamma
@@ -332,8 +335,9 @@ def fit_dataset(
     `central_starts` how many starts at the first wavelength (to find distinct
     minima); `joint_shape`: True, every fit includes the thinnest plate's
     normal-incidence BTDF shape where it was measured (`_objective.Shape`);
-    "auto" (default), so only if that plate's h/mu at the start's mu is at
-    most `JOINT_MAX_TAU`; `out` the result file (netCDF; resumed if it
+    "auto" (default): the Gamma search's fits do, the others only if that
+    plate's h/mu at the start's mu is at most `JOINT_MAX_TAU`; False: none
+    (the paper's BTDF chi^2 in the search); `out` the result file (netCDF; resumed if it
     exists); `progress(msg)` and
     `on_wavelength(k, nm)` callbacks (after the k-th finished wavelength).
 
@@ -379,8 +383,9 @@ def fit_dataset(
             front=front, back=back, shape_plate=shape_plate,
         )
 
-    def shape_at(w):  # the thinnest plate's BTDF shape joins the fits where it was measured
-        return thin if joint and shape_unusable(ds, thin, w) is None else None
+    def shape_at(w, search=False):  # the thinnest plate's BTDF shape joins the fits where it was measured
+        use = joint or (search and joint_shape == "auto")
+        return thin if use and shape_unusable(ds, thin, w) is None else None
 
     for i, j in _order(wl, start_nm):
         w = float(wl[i])
@@ -396,7 +401,8 @@ def fit_dataset(
         if gamma is None and (per_wavelength_gamma or gamma_search is None):
             warm = base if neighbour is None else dict(mu=neighbour.mu, kappa=neighbour.kappa, g=neighbour.g)
             gs, _ = search_gamma(
-                ds, w, lambda gm: scene_at(w, gm, shape_at(w)), warm, settings, n_w, front, back, gamma_grid, progress,
+                ds, w, lambda gm: scene_at(w, gm, shape_at(w, search=True)), warm, settings, n_w, front, back, gamma_grid,
+                progress,
                 warm=neighbour is not None,
             )
             if not per_wavelength_gamma:
