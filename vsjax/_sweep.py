@@ -225,7 +225,7 @@ def _settings_hash(ds, settings: dict) -> str:
     return h.hexdigest()
 
 
-def _result_dataset(wl, labels, done: dict, settings: dict, digest: str, gamma_search):
+def _result_dataset(wl, labels, done: dict, settings: dict, digest: str, gamma_search, extra=None):
     import xarray as xr
 
     W, C = wl.size, len(labels)
@@ -255,7 +255,7 @@ def _result_dataset(wl, labels, done: dict, settings: dict, digest: str, gamma_s
     data["gamma_interval"] = (("wavelength_nm", "bound"), gi)
     attrs = dict(
         vsjax_version=__version__, settings=json.dumps(settings, sort_keys=True), settings_hash=digest,
-        seed=int(settings["fit"]["seed"]),
+        seed=int(settings["fit"]["seed"]), **(extra or {}),
     )
     if gamma_search is not None:
         attrs["gamma_search"] = json.dumps(dataclasses.asdict(gamma_search))
@@ -322,6 +322,7 @@ def fit_dataset(
     central_starts: int = 3,
     joint_shape: bool | str = "auto",
     out: str | None = None,
+    attrs: dict | None = None,
     progress: Callable[[str], None] | None = None,
     on_wavelength: Callable[[int, float], None] | None = None,
 ):
@@ -338,7 +339,8 @@ def fit_dataset(
     "auto" (default): the Gamma search's fits do, the others only if that
     plate's h/mu at the start's mu is at most `JOINT_MAX_TAU`; False: none
     (the paper's BTDF chi^2 in the search); `out` the result file (netCDF; resumed if it
-    exists); `progress(msg)` and
+    exists); `attrs` extra attributes of the result (not part of its settings,
+    e.g. the data file's path); `progress(msg)` and
     `on_wavelength(k, nm)` callbacks (after the k-th finished wavelength).
 
     **Returns:** the result as an `xarray.Dataset`.
@@ -428,9 +430,9 @@ def fit_dataset(
         done[i] = (fit, meta)
         finished += 1
         if out is not None:
-            _write_atomic(_result_dataset(wl, labels_ref, done, record, digest, gamma_search), out)
+            _write_atomic(_result_dataset(wl, labels_ref, done, record, digest, gamma_search, attrs), out)
         if progress:
             progress(f"{w:g} nm: mu {fit.mu:.4g} kappa {fit.kappa:.3g} g {fit.g:.4f} Phi {fit.phi:.2e} ({fit.wall_s:.1f} s)")
         if on_wavelength:
             on_wavelength(finished, w)
-    return _result_dataset(wl, labels_ref, done, record, digest, gamma_search)
+    return _result_dataset(wl, labels_ref, done, record, digest, gamma_search, attrs)

@@ -277,7 +277,7 @@ def _fit_json(res) -> dict:
     return doc
 
 
-def _run_fit(ds, args, out):
+def _run_fit(ds, args, out, data_path=None):
     from ._sweep import GAMMA_GRID, fit_dataset
 
     try:
@@ -294,6 +294,7 @@ def _run_fit(ds, args, out):
             per_wavelength_gamma=args.per_wavelength_gamma, settings=_fit_settings(args), wavelengths=wl,
             source=args.source, n=args.n, front=_surface(args.front, "front"), back=_surface(args.back, "back"),
             joint_shape=_JOINT[args.joint_shape], out=out, progress=log,
+            attrs=None if data_path is None else {"data_path": data_path},
             on_wavelength=(lambda k, w: bar.update(k - bar.n)) if bar else None,
         )
     except ValueError as err:
@@ -325,7 +326,9 @@ def _print_fit(res):
 
 def _fit(args) -> int:
     ds = _load(args.data, args.n)
-    res = _run_fit(ds, args, args.out)
+    import os
+
+    res = _run_fit(ds, args, args.out, data_path=os.path.abspath(args.data))
     print(json.dumps(_fit_json(res)) if args.json else "", end="\n" if args.json else "")
     if not args.json:
         _print_fit(res)
@@ -401,6 +404,151 @@ def _relief(args) -> int:
             f"{k:g} deg: {v:.3f}" for k, v in fit.residual.items()))
         if args.out:
             print(f"slope density written to {args.out} (use --front table:{args.out})")
+    return 0
+
+
+EXIT_NOT_CONVERGED = 3
+
+
+def _prior_overrides(spec):
+    """`mu=0.05:0.3,gamma=1:4` -> {name: (low, high)}."""
+    out = {}
+    for part in filter(None, (spec or "").split(",")):
+        name, _, rng = part.partition("=")
+        name = name.strip()
+        if name not in ("mu", "kappa", "g", "gamma"):
+            raise UsageError(f"prior = {part!r}: the parameter must be mu, kappa, g or gamma")
+        try:
+            lo, hi = (float(v) for v in rng.split(":"))
+        except ValueError:
+            raise UsageError(f"prior = {part!r}: give {name}=LOW:HIGH") from None
+        out[name] = (lo, hi)
+    return out
+
+
+def _is_fit_result(path) -> bool:
+    if not str(path).endswith(".nc"):
+        return False
+    import xarray as xr
+
+    with xr.open_dataset(path, engine="h5netcdf") as f:
+        return "settings_hash" in f.attrs and "done" in f.data_vars
+
+
+def _sample_settings(args):
+    import dataclasses
+
+    from ._posterior import SAMPLE_PRESETS
+
+    s = SAMPLE_PRESETS[args.preset]
+    changes = {"seed": args.seed, "target_ess": args.ess, "max_steps": args.max_steps, "walkers": args.walkers}
+    try:
+        return dataclasses.replace(s, **{k: v for k, v in changes.items() if v is not None})
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+
+
+def _sample_job(args, out):
+    """The point fit if needed, then the posteriors into folder `out`: the
+    summary document."""
+    import argparse
+    import os
+
+    import xarray as xr
+
+    from ._sampling import sample_dataset, starts_from_fit
+
+    source = args.fit_or_data
+    if _is_fit_result(source):
+        with xr.open_dataset(source, engine="h5netcdf") as f:
+            res = f.load()
+        data = args.data or res.attrs.get("data_path")
+        if not data:
+            raise UsageError(f"{source}: a fit result without the path of its data; give --data")
+        ds = _load(data, args.n)
+        rec = json.loads(res.attrs["settings"])
+        front, back, src, angles, plates = rec["front"], rec["back"], rec["source"], rec["angles"], rec["plates"]
+    else:
+        ds = _load(source, args.n)
+        front, back, src, angles, plates = args.front, args.back, args.source, [10.0, 20.0, 30.0, 45.0], None
+        fit_args = argparse.Namespace(
+            wavelengths=args.wavelengths, gamma=args.gamma, gamma_grid=args.gamma_grid, per_wavelength_gamma=False,
+            preset=args.preset, photons=None, steps=None, seed=args.seed, method=None, precision=None, source=src,
+            n=args.n, front=front, back=back, joint_shape="auto")
+        os.makedirs(out, exist_ok=True)
+        res = _run_fit(ds, fit_args, os.path.join(out, "fit.nc"), data_path=os.path.abspath(source))
+    starts = starts_from_fit(res)
+    if args.wavelengths:
+        keep = set(_wavelength_list(args.wavelengths, "wavelengths"))
+        starts = {w: v for w, v in starts.items() if w in keep}
+        if not starts:
+            raise UsageError(f"wavelengths = {args.wavelengths!r}: none of them was fitted")
+    settings = _sample_settings(args)
+    try:
+        from tqdm import tqdm
+    except ImportError:
+        tqdm = None
+    bars = {}
+
+    def on_stage(wl, stage, done, total):
+        if tqdm is None:
+            return
+        key = (wl, stage)
+        if key not in bars:
+            for b in bars.values():
+                b.close()
+            bars.clear()
+            bars[key] = tqdm(total=total, file=sys.stderr, desc=f"{wl:g} nm {stage}", unit="slice" if stage == "emulator" else "step")
+        bars[key].update(done - bars[key].n)
+
+    try:
+        doc = sample_dataset(
+            ds, starts, settings, out=out, gamma=args.gamma, prior=_prior_overrides(args.prior), angles=angles,
+            plates=plates, source=src, n=args.n, front=_surface(front, "front"), back=_surface(back, "back"),
+            face_specs=(front, back), check_modes=not args.no_modes, redo_unconverged=args.resume_unconverged,
+            progress=lambda m: print(m, file=sys.stderr), on_stage=on_stage)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    finally:
+        for b in bars.values():
+            b.close()
+    return doc
+
+
+def _print_sample(doc):
+    print(f"{'nm':>6} {'param':>11} {'median':>10} {'q05':>10} {'q95':>10} {'r_hat':>6} {'ess':>6}  verdict")
+    for e in doc["wavelengths"]:
+        for k in ("mu", "kappa", "g", "gamma", "mean_cosine"):
+            v = e[k]
+            rh = "-" if v.get("r_hat") is None else f"{v['r_hat']:.3f}"
+            es = "-" if v.get("ess") is None else f"{v['ess']:.0f}"
+            print(f"{e['wavelength_nm']:6g} {k:>11} {v['median']:10.4g} {v['q05']:10.4g} {v['q95']:10.4g} {rh:>6} {es:>6}  {v.get('verdict', '')}")
+        print(f"{'':6} {e['status']}; {e['multimodality'].get('verdict', 'modes not checked')}")
+
+
+def _sample(args) -> int:
+    doc = _sample_job(args, args.out)
+    doc = dict(doc, out=args.out)
+    if args.json:
+        print(json.dumps(doc))
+    else:
+        _print_sample(doc)
+        print(f"posteriors in {args.out} (vsjax report {args.out})")
+    converged = all(e["converged"] for e in doc["wavelengths"])
+    if not converged:
+        print("vsjax: not every chain converged (see status); rerun with --resume-unconverged and a larger --max-steps",
+              file=sys.stderr)
+    return 0 if converged else EXIT_NOT_CONVERGED
+
+
+def _report(args) -> int:
+    from .report import write_report
+
+    try:
+        page = write_report(args.result, args.out)
+    except (OSError, ValueError) as err:
+        raise UsageError(str(err)) from None
+    print(json.dumps({"report": page}) if args.json else f"report: {page}")
     return 0
 
 
@@ -487,6 +635,34 @@ def build_parser() -> argparse.ArgumentParser:
     rel.add_argument("--json", action="store_true")
     rel.set_defaults(func=_relief)
     demo.set_defaults(func=_demo)
+
+    smp = sub.add_parser("sample", help="posterior per wavelength (emcee on an emulator of the walks; resumable)")
+    smp.add_argument("fit_or_data", metavar="FIT_OR_DATA", help="a fit result (.nc from vsjax fit) or a dataset (then it is fitted first)")
+    smp.add_argument("--out", required=True, help="output folder (posteriors, chains, summary.json); an existing one is resumed")
+    smp.add_argument("--data", help="the dataset of a fit result that does not record it")
+    smp.add_argument("--gamma", type=float, help="fix Gamma (> 0); without it Gamma is sampled")
+    smp.add_argument("--gamma-grid", default="1.5,2,2.5,3,3.5", help="Gamma values of the point fit's search (raw data only)")
+    smp.add_argument("--n", type=float, help="host index (>= 1); default: from the dataset")
+    smp.add_argument("--wavelengths", help="subset: LOW:HIGH:STEP or a comma-separated list (nm)")
+    smp.add_argument("--source", choices=("auto", "sphere", "goniometer"), default="auto", help="where R_E, T_E come from (raw data)")
+    smp.add_argument("--front", default="smooth", help="front face (raw data): smooth, beckmann:A, ggx:A, table:FILE")
+    smp.add_argument("--back", default="smooth", help="back face (raw data)")
+    smp.add_argument("--prior", help="override prior bounds: mu=LOW:HIGH,kappa=...,g=...,gamma=... (default: around the fit)")
+    smp.add_argument("--preset", choices=("quick", "standard"), default="standard", help="emulator walks and sampler budget (see README)")
+    smp.add_argument("--ess", type=int, help="target effective sample size per parameter")
+    smp.add_argument("--max-steps", type=int, help="most steps per walker")
+    smp.add_argument("--walkers", type=int, help="emcee walkers (>= 8)")
+    smp.add_argument("--seed", type=int, help="random seed (walks and sampler)")
+    smp.add_argument("--no-modes", action="store_true", help="skip the second, dispersed ensemble of the multimodality check")
+    smp.add_argument("--resume-unconverged", action="store_true", help="continue the chains that did not converge")
+    smp.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    smp.set_defaults(func=_sample)
+
+    rep = sub.add_parser("report", help="figures and an HTML report of a vsjax sample folder or a fit result")
+    rep.add_argument("result", help="a folder written by vsjax sample (or demo), or a fit result (.nc)")
+    rep.add_argument("--out", help="folder for report.html and figures (default: the result's folder)")
+    rep.add_argument("--json", action="store_true")
+    rep.set_defaults(func=_report)
     return parser
 
 

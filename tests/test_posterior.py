@@ -1,0 +1,151 @@
+"""The posterior: the Chebyshev emulator, the likelihood, emcee, resumption.
+
+Plates are thin (h/mu 2-5) and walks short, to keep CI fast.  Tolerances:
+the emulator's discrepancy from walks is bounded by its own MC error and the
+check walks' (each about the node walks' relative standard error), so 3 of
+them; the tenfold test uses an exact model (the emulator itself as the truth)
+so that the posterior's width is set by the declared noise alone.
+"""
+
+import dataclasses
+import json
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from vsjax._instrument import Goniometer
+from vsjax._objective import build_scene
+from vsjax._posterior import (
+    Emulator, Likelihood, Prior, SampleSettings, _chebyshev, _lobatto, build_emulator, fit_series, sample,
+    to_x, validate_emulator,
+)
+from vsjax._synth import Noise, add_noise, synthesize
+
+PLATES = {"a": 0.2, "b": 0.3, "c": 0.5}
+TRUTH = dict(mu=0.1, kappa=0.01, g=0.7, gamma=2.0)
+TINY = SampleSettings(photons=1000, steps=400, nodes=(5, 5, 3, 5), degree=(3, 3, 2, 4), validation=8, walkers=16,
+                      chunk=100, max_steps=200, target_ess=10_000)
+
+
+@pytest.fixture(scope="module")
+def data():
+    gon = Goniometer.from_points(np.arange(5.0, 90, 10.0), np.arange(30.0, 180, 60.0), incidence_deg=(0.0, 10.0, 20.0, 30.0, 45.0))
+    ds = synthesize(TRUTH, [560.0], PLATES, goniometer=gon, brdf_incidences=(10.0, 20.0, 30.0, 45.0), btdf_incidences=(0.0,),
+                    photons=10_000, steps=400, seed=3, precision="float32")
+    return add_noise(ds, Noise(rel=0.07, scale_max=0.03, seed=1))
+
+
+@pytest.fixture(scope="module")
+def emulated(data):
+    scene = build_scene(data, 560.0, photons=TINY.photons, steps=TINY.steps, seed=0, precision="float32")
+    prior = Prior(mu=(0.06, 0.16), kappa=(1e-3, 0.05), g=(0.5, 0.85), gamma=(1.2, 3.0))
+    emu = build_emulator(scene, prior, TINY)
+    emu, report = validate_emulator(emu, scene, prior, TINY)
+    return scene, prior, emu, report
+
+
+def test_series_reproduces_a_polynomial_of_its_degree():
+    rng = np.random.default_rng(0)
+    n, deg = [6, 4, 1, 5], [3, 2, 0, 4]
+    t = [_lobatto(k) if k > 1 else np.zeros(1) for k in n]
+    true = rng.standard_normal((deg[0] + 1, deg[1] + 1, 1, deg[3] + 1, 2))
+    basis = [_chebyshev(t[i], deg[i]) for i in range(4)]
+    values = np.einsum("abcdv,ia,jb,kc,ld->ijklv", true, *basis)
+    coef = fit_series(values, t, deg)
+    np.testing.assert_allclose(coef, true, atol=1e-10)
+    # and the Emulator evaluates the series (of log values) at box coordinates
+    lo, hi = np.array([0.0, -1.0, 2.0, 1.0]), np.array([2.0, 1.0, 2.0, 3.0])
+    emu = Emulator(lo=jnp.asarray(lo), hi=jnp.asarray(hi), coef=jnp.asarray(coef), model_error=jnp.zeros(2), mc_rel=jnp.zeros(2))
+    x = np.array([[0.5, 0.2, 2.0, 2.5]])
+    tt = [2 * (x[0, i] - lo[i]) / (hi[i] - lo[i]) - 1 if hi[i] > lo[i] else 0.0 for i in range(4)]
+    expect = np.exp(np.einsum("abcdv,a,b,c,d->v", true, *[_chebyshev(np.array(tt[i]), deg[i]) for i in range(4)]))
+    np.testing.assert_allclose(np.asarray(emu(jnp.asarray(x))[0]), expect, rtol=1e-12)
+
+
+def test_emulator_agrees_with_the_walks_within_their_mc_error(emulated):
+    _, _, emu, report = emulated
+    mc = np.asarray(emu.mc_rel)
+    assert report["points"] == TINY.validation
+    # per value: the discrepancy holds the check walks' MC error and the emulator's (smoothed) one
+    assert np.all(np.array(report["per_value"]) < 3 * mc), (report["per_value"], mc)
+    np.testing.assert_array_equal(np.asarray(emu.model_error), report["per_value"])
+
+
+def test_bad_prior_and_settings_name_the_field():
+    with pytest.raises(ValueError, match="prior mu low"):
+        Prior(mu=(-1.0, 1.0), kappa=(1e-3, 0.1), g=(0.0, 0.9))
+    with pytest.raises(ValueError, match="prior kappa high"):
+        Prior(mu=(0.1, 1.0), kappa=(1e-3, 0.9), g=(0.0, 0.9))
+    with pytest.raises(ValueError, match="prior g = \\(0.9, 0.1\\)"):
+        Prior(mu=(0.1, 1.0), kappa=(1e-3, 0.1), g=(0.9, 0.1))
+    with pytest.raises(ValueError, match="degree"):
+        SampleSettings(nodes=(5, 5, 3, 5), degree=(5, 3, 2, 4))
+    with pytest.raises(ValueError, match="walkers"):
+        SampleSettings(walkers=4)
+    with pytest.raises(ValueError, match="nothing to sample"):
+        p = Prior(mu=(0.1, 0.1), kappa=(0.01, 0.01), g=(0.7, 0.7), gamma=(2.0, 2.0))
+        sample(None, None, p, TRUTH, TINY)
+
+
+def test_same_seed_same_chain_and_resumed_equals_uninterrupted(emulated, tmp_path):
+    scene, prior, emu, _ = emulated
+    like = Likelihood.of(scene, emu, TINY.scale_max)
+    full = sample(emu, like, prior, TRUTH, TINY, backend=str(tmp_path / "a.h5"))
+    again = sample(emu, like, prior, TRUTH, TINY, backend=str(tmp_path / "b.h5"))
+    chain = lambda p: np.stack([p.idata.posterior[k].values for k in ("mu", "kappa", "g", "gamma")])
+    np.testing.assert_array_equal(chain(full), chain(again))
+    # interrupted after the first chunk (a budget of 100 steps), then resumed with the full budget
+    part = sample(emu, like, prior, TRUTH, dataclasses.replace(TINY, max_steps=100), backend=str(tmp_path / "c.h5"))
+    assert part.steps == 100
+    resumed = sample(emu, like, prior, TRUTH, TINY, backend=str(tmp_path / "c.h5"))
+    assert resumed.steps == full.steps == 200
+    np.testing.assert_array_equal(chain(resumed), chain(full))
+    # the budget was too small to converge, and the status says so
+    assert not full.converged and full.status.startswith("not converged: ESS")
+
+
+def test_tenfold_less_noise_tenfold_narrower_posterior(emulated):
+    """With an exact model (data = the emulator at the truth, no model error),
+    the posterior's width scales with the declared noise: 0.7 and 0.07 percent."""
+    scene, prior, emu, _ = emulated
+    exact = emu
+    E = np.asarray(exact(jnp.asarray(to_x(**{k: TRUTH[k] for k in ("mu", "kappa", "g", "gamma")})[None]))[0])
+    settings = dataclasses.replace(TINY, walkers=32, chunk=1000, max_steps=3000, target_ess=400)
+
+    def posterior(rel, scale):
+        var = jnp.asarray(np.full(E.size, rel**2 + scale**2 / 3))
+        like = Likelihood(E=jnp.asarray(E), var=var)
+        return sample(exact, like, prior, TRUTH, settings)
+
+    wide, narrow = posterior(0.007, 0.003), posterior(0.0007, 0.0003)
+
+    def best_sd(p):
+        X = np.stack([np.log(p.idata.posterior["mu"].values.ravel()), p.idata.posterior["g"].values.ravel(),
+                      p.idata.posterior["gamma"].values.ravel(), np.log(p.idata.posterior["kappa"].values.ravel())])
+        return np.sqrt(np.linalg.eigvalsh(np.cov(X)))
+
+    ratio = best_sd(wide) / best_sd(narrow)
+    # at 0.7 percent every direction is determined and the posterior near
+    # Gaussian (at the paper's 7 percent it is not: the mu-g valley reaches the
+    # prior's bounds), so all of them narrow tenfold, within the sampling error
+    # of an ESS of 400 on a standard deviation (~5 percent each, 0.2 allowed)
+    assert np.all(np.abs(ratio / 10 - 1) < 0.2), ratio
+    for k in ("mu", "kappa", "g", "gamma", "mean_cosine"):
+        r = wide.summary[k]["sd"] / narrow.summary[k]["sd"]
+        assert abs(r / 10 - 1) < 0.2, (k, r)
+    # and the truth is inside the narrow 90 percent intervals
+    for k in ("mu", "kappa", "g"):
+        s = narrow.summary[k]
+        assert s["q05"] < TRUTH[k] < s["q95"], (k, s)
+
+
+def test_posterior_holds_the_truth_of_a_noisy_virtual_sample(emulated):
+    scene, prior, emu, _ = emulated
+    like = Likelihood.of(scene, emu, 0.03)
+    settings = dataclasses.replace(TINY, walkers=32, chunk=1000, max_steps=2000, target_ess=300)
+    post = sample(emu, like, prior, TRUTH, settings)
+    for k in ("mu", "kappa", "g", "gamma"):
+        s = post.summary[k]
+        assert s["q025"] < TRUTH[k] < s["q975"], (k, s)
+    assert json.dumps(post.correlation)  # serialisable

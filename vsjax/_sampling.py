@@ -1,0 +1,177 @@
+"""Posteriors of a whole dataset, wavelength by wavelength, into an output folder.
+
+`sample_dataset(ds, starts, settings, out=...)` writes, per wavelength:
+
+- `posterior_<nm>nm.nc`: the chain after burn-in as `arviz.InferenceData`
+  (groups posterior, sample_stats, posterior_predictive: R_T, T_T of every
+  configuration at 200 posterior draws, observed_data: R_E, T_E), with the
+  summary, diagnostics, prior, settings, seed and version in its attributes:
+  everything `vsjax report` needs, so a report never reruns a sampler;
+- `chains.h5`: emcee's backend, every step (group `<nm>`), for resuming;
+- `emulator_<nm>nm.npz`: the emulator's node walks so far, for resuming;
+
+and after every wavelength `summary.json` (atomic).  A wavelength whose
+posterior file exists with the same data and settings is not redone; one
+made with other settings is refused (choose another folder).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+
+import numpy as np
+
+from ._objective import PAPER_ANGLES, build_scene
+from ._posterior import (
+    CHAIN_FIELDS, NAMES, Likelihood, Prior, SampleSettings, build_emulator, multimodality, sample, validate_emulator,
+)
+from ._version import __version__
+
+PREDICTIVE_DRAWS = 200
+
+
+def _tag(wl: float) -> str:
+    return f"{wl:g}nm"
+
+
+def _digest_of(ds, record: dict) -> str:
+    from ._sweep import _settings_hash
+
+    return _settings_hash(ds, record)[:16]
+
+
+def _write_json_atomic(doc, path):
+    tmp = f"{path}.tmp"
+    with open(tmp, "w") as f:
+        json.dump(doc, f, indent=1)
+    os.replace(tmp, path)
+
+
+def _save_idata(idata, path):
+    tmp = f"{path}.tmp"
+    idata.to_netcdf(tmp, engine="h5netcdf")
+    os.replace(tmp, path)
+
+
+def wavelength_entry(post, emu_report: dict, wl: float, wall_s: float) -> dict:
+    """The JSON of one wavelength (design.md: per parameter median, q05, q95, r_hat, ess)."""
+    entry = {"wavelength_nm": float(wl)}
+    for k in NAMES:
+        entry[k] = {a: post.summary[k][a] for a in ("median", "q05", "q16", "q84", "q95", "sd", "r_hat", "ess", "tau", "verdict")
+                    if a in post.summary[k]}
+    entry.update(status=post.status, converged=post.converged, steps=post.steps, discard=post.discard,
+                 acceptance=post.acceptance, correlation=post.correlation, multimodality=post.multimodality,
+                 emulator=dict(rms=emu_report["rms"], max=emu_report["max"], points=emu_report["points"]), wall_s=wall_s)
+    return entry
+
+
+def sample_dataset(ds, starts: dict, settings: SampleSettings, *, out: str, gamma: float | None = None,
+                   prior: dict | None = None, angles=PAPER_ANGLES, plates=None, source="auto", n=None, front=None, back=None,
+                   face_specs=("smooth", "smooth"), check_modes: bool = True, redo_unconverged: bool = False,
+                   progress=None, on_stage=None) -> dict:
+    """Sample every wavelength of `starts` ({nm: {mu, kappa, g, gamma}}, from a
+    point fit) into folder `out` (module docstring).  `gamma` fixes Gamma;
+    `prior` overrides bounds of `Prior.around` ({name: (low, high)}).
+    `redo_unconverged`: continue the chains of wavelengths that did not
+    converge (with this call's budget: `max_steps`, `target_ess`).
+    `progress(msg)`; `on_stage(wl, stage, done, total)` for progress bars.
+    **Returns:** the summary document (also in `out/summary.json`)."""
+    from ._interface import Smooth
+
+    front = Smooth() if front is None else front
+    back = Smooth() if back is None else back
+    os.makedirs(out, exist_ok=True)
+    record = dict(settings={k: getattr(settings, k) for k in CHAIN_FIELDS}, gamma=gamma, prior=prior, angles=[float(a) for a in angles],
+                  plates=None if plates is None else [str(p) for p in plates], source=source, n=n,
+                  front=face_specs[0], back=face_specs[1], starts={f"{k:g}": v for k, v in starts.items()}, vsjax_version=__version__)
+    digest = _digest_of(ds, record)
+    summary_path = os.path.join(out, "summary.json")
+    doc = dict(vsjax_version=__version__, seed=settings.seed, settings_hash=digest, settings=record, wavelengths=[])
+    budget = dict(chunk=settings.chunk, max_steps=settings.max_steps, target_ess=settings.target_ess)
+    if os.path.exists(summary_path):
+        with open(summary_path) as f:
+            old = json.load(f)
+        if old.get("settings_hash") != digest:
+            raise ValueError(f"out = {out}: holds posteriors made with other data or settings; remove them or choose another --out")
+        doc = old
+        if redo_unconverged:
+            doc["wavelengths"] = [e for e in doc["wavelengths"] if e["converged"]]
+    done = {e["wavelength_nm"] for e in doc["wavelengths"]}
+    for wl in sorted(starts, key=lambda w: abs(w - 560.0)):
+        if float(wl) in done:
+            if progress:
+                progress(f"{wl:g} nm: done earlier")
+            continue
+        t0 = time.perf_counter()
+        s = dict(starts[wl])
+        if gamma is not None:
+            s["gamma"] = gamma
+        bounds = dataclasses.asdict(Prior.around(s["mu"], s["kappa"], s["g"], gamma))
+        bounds.update(prior or {})
+        if gamma is not None:
+            bounds["gamma"] = (gamma, gamma)
+        pr = Prior(**bounds)
+        scene = build_scene(ds, wl, gamma_fixed_hg=gamma == 1.5, angles=angles, plates=plates, source=source, n=n,
+                            photons=settings.photons, steps=settings.steps, seed=settings.seed, precision=settings.precision,
+                            front=front, back=back)
+        tag = _tag(wl)
+        emu = build_emulator(scene, pr, settings, cache=os.path.join(out, f"emulator_{tag}.npz"),
+                             progress=(lambda i, k: on_stage(wl, "emulator", i, k)) if on_stage else None)
+        emu, emu_report = validate_emulator(emu, scene, pr, settings)
+        if progress:
+            progress(f"{wl:g} nm: emulator vs walks at {emu_report['points']} points: RMS {emu_report['rms']:.3f}, max {emu_report['max']:.3f} relative")
+        like = Likelihood.of(scene, emu, settings.scale_max)
+        post = sample(emu, like, pr, s, settings, backend=os.path.join(out, "chains.h5"), name=tag,
+                      progress=(lambda i, k, e: on_stage(wl, "sample", i, k)) if on_stage else None)
+        if check_modes:
+            post.multimodality = multimodality(emu, like, pr, post, settings)
+        _predictive(post, emu, scene, settings)
+        wall = time.perf_counter() - t0
+        entry = wavelength_entry(post, emu_report, wl, wall)
+        post.idata.posterior.attrs.update(
+            vsjax_version=__version__, seed=settings.seed, settings_hash=digest, settings=json.dumps(record),
+            summary=json.dumps(entry), emulator=json.dumps(emu_report), wavelength_nm=float(wl),
+            labels=json.dumps([list(x) for x in scene.labels]))
+        _save_idata(post.idata, os.path.join(out, f"posterior_{tag}.nc"))
+        doc["wavelengths"].append(entry)
+        doc["wavelengths"].sort(key=lambda e: e["wavelength_nm"])
+        doc["budget"] = budget
+        _write_json_atomic(doc, summary_path)
+        if progress:
+            m = entry["mean_cosine"]
+            progress(f"{wl:g} nm: {post.status}; mean cosine {m['median']:.4f} [{m['q05']:.4f}, {m['q95']:.4f}] ({wall:.0f} s)")
+    return doc
+
+
+def _predictive(post, emu, scene, settings):
+    """Add the posterior predictive R_T, T_T (emulator at draws) and the data."""
+    import jax.numpy as jnp
+    import xarray as xr
+
+    p = post.idata.posterior
+    flat = {k: p[k].values.ravel() for k in ("mu", "g", "gamma", "kappa")}
+    rng = np.random.default_rng([settings.seed, 17])
+    pick = rng.choice(flat["mu"].size, size=min(PREDICTIVE_DRAWS, flat["mu"].size), replace=False)
+    x = np.column_stack([np.log(flat["mu"][pick]), flat["g"][pick], flat["gamma"][pick], np.log(flat["kappa"][pick])])
+    v = np.asarray(emu(jnp.asarray(x, emu.coef.dtype)), float)
+    C = len(scene.labels)
+    cfg = [f"{a}@{b:g}" for a, b in scene.labels]
+    pred = xr.Dataset({"R_T": (("chain", "draw", "config"), v[None, :, :C]), "T_T": (("chain", "draw", "config"), v[None, :, C:])},
+                      coords=dict(chain=[0], draw=np.arange(len(pick)), config=cfg))
+    obs = xr.Dataset({"R_E": ("config", np.asarray(scene.R_E, float)), "T_E": ("config", np.asarray(scene.T_E, float)),
+                      "rel_uncertainty_R": ("config", np.asarray(scene.rel_uncertainty, float)[:C]),
+                      "rel_uncertainty_T": ("config", np.asarray(scene.rel_uncertainty, float)[C:])}, coords=dict(config=cfg))
+    post.idata.add_groups(posterior_predictive=pred, observed_data=obs)
+
+
+def starts_from_fit(res) -> dict:
+    """{nm: {mu, kappa, g, gamma}} of the finished wavelengths of a fit result."""
+    out = {}
+    for i, w in enumerate(np.asarray(res["wavelength_nm"].values, float)):
+        if bool(res["done"].values[i]):
+            out[float(w)] = {k: float(res[k].values[i]) for k in ("mu", "kappa", "g", "gamma")}
+    return out
+
