@@ -17,14 +17,14 @@ import pytest
 from vsjax._instrument import Goniometer
 from vsjax._objective import build_scene
 from vsjax._posterior import (
-    Emulator, Likelihood, Prior, SampleSettings, _chebyshev, _lobatto, build_emulator, fit_series, sample,
-    to_x, validate_emulator,
+    Emulator, Likelihood, Prior, SampleSettings, _basis, _chebyshev, _lobatto, basis_indices, box_edges_touched, build_emulator,
+    emulator_box, fit_series, from_u, halton, sample, to_u, to_x, validate_emulator, walk_points,
 )
 from vsjax._synth import Noise, add_noise, synthesize
 
 PLATES = {"a": 0.2, "b": 0.3, "c": 0.5}
 TRUTH = dict(mu=0.1, kappa=0.01, g=0.7, gamma=2.0)
-TINY = SampleSettings(photons=1000, steps=400, nodes=(5, 5, 3, 5), degree=(3, 3, 2, 4), validation=8, walkers=16,
+TINY = SampleSettings(photons=1000, steps=400, points=40, degree=3, kappa_nodes=5, kappa_degree=4, validation=8, walkers=16,
                       chunk=100, max_steps=200, target_ess=10_000)
 
 
@@ -40,27 +40,33 @@ def data():
 def emulated(data):
     scene = build_scene(data, 560.0, photons=TINY.photons, steps=TINY.steps, seed=0, precision="float32")
     prior = Prior(mu=(0.06, 0.16), kappa=(1e-3, 0.05), g=(0.5, 0.85), gamma=(1.2, 3.0))
-    emu = build_emulator(scene, prior, TINY)
+    emu = build_emulator(scene, emulator_box(prior, TRUTH), TINY, prior)
     emu, report = validate_emulator(emu, scene, prior, TINY)
     return scene, prior, emu, report
 
 
 def test_series_reproduces_a_polynomial_of_its_degree():
+    """Least squares on scattered points recovers a series of the basis exactly,
+    and the Emulator evaluates it at the similarity coordinates of x."""
     rng = np.random.default_rng(0)
-    n, deg = [6, 4, 1, 5], [3, 2, 0, 4]
-    t = [_lobatto(k) if k > 1 else np.zeros(1) for k in n]
-    true = rng.standard_normal((deg[0] + 1, deg[1] + 1, 1, deg[3] + 1, 2))
-    basis = [_chebyshev(t[i], deg[i]) for i in range(4)]
-    values = np.einsum("abcdv,ia,jb,kc,ld->ijklv", true, *basis)
-    coef = fit_series(values, t, deg)
-    np.testing.assert_allclose(coef, true, atol=1e-10)
-    # and the Emulator evaluates the series (of log values) at box coordinates
-    lo, hi = np.array([0.0, -1.0, 2.0, 1.0]), np.array([2.0, 1.0, 2.0, 3.0])
-    emu = Emulator(lo=jnp.asarray(lo), hi=jnp.asarray(hi), coef=jnp.asarray(coef), model_error=jnp.zeros(2), mc_rel=jnp.zeros(2))
-    x = np.array([[0.5, 0.2, 2.0, 2.5]])
-    tt = [2 * (x[0, i] - lo[i]) / (hi[i] - lo[i]) - 1 if hi[i] > lo[i] else 0.0 for i in range(4)]
-    expect = np.exp(np.einsum("abcdv,a,b,c,d->v", true, *[_chebyshev(np.array(tt[i]), deg[i]) for i in range(4)]))
-    np.testing.assert_allclose(np.asarray(emu(jnp.asarray(x))[0]), expect, rtol=1e-12)
+    index = basis_indices(3, 3)
+    assert len(index) == 20 and index.sum(1).max() == 3
+    true = rng.standard_normal((len(index), 4, 2))
+    t_walk = 2 * halton(60, 3) - 1
+    t_kappa = np.broadcast_to(_lobatto(6), (60, 6))
+    A = _basis(t_walk, index)
+    B = _chebyshev(t_kappa, 3)
+    values = np.einsum("pm,pkd,mdv->pkv", A, B, true)
+    np.testing.assert_allclose(fit_series(t_walk, t_kappa, values, index, 3), true, atol=1e-10)
+    lo, hi = np.array([0.0, -0.5, 1.0, 1.0]), np.array([2.0, 0.9, 3.0, 3.0])
+    emu = Emulator(lo=jnp.asarray(lo), hi=jnp.asarray(hi), coef=jnp.asarray(true), index=tuple(map(tuple, index.tolist())),
+                   walk_dims=(0, 1, 2), model_error=jnp.zeros(2), mc_rel=jnp.zeros(2))
+    u = np.array([0.5, 0.2, 2.0, 2.5])
+    x = np.asarray(from_u(jnp.asarray(u)))[None]
+    np.testing.assert_allclose(np.asarray(to_u(jnp.asarray(x)))[0], u, rtol=1e-12)
+    tt = (2 * (u - lo) / (hi - lo) - 1)[None]
+    expect = np.exp(np.einsum("pm,pd,mdv->pv", _basis(tt[:, :3], index), _chebyshev(tt[:, 3], 3), true))
+    np.testing.assert_allclose(np.asarray(emu(jnp.asarray(x))), expect, rtol=1e-10)
 
 
 def test_emulator_agrees_with_the_walks_within_their_mc_error(emulated):
@@ -79,8 +85,10 @@ def test_bad_prior_and_settings_name_the_field():
         Prior(mu=(0.1, 1.0), kappa=(1e-3, 0.9), g=(0.0, 0.9))
     with pytest.raises(ValueError, match="prior g = \\(0.9, 0.1\\)"):
         Prior(mu=(0.1, 1.0), kappa=(1e-3, 0.1), g=(0.9, 0.1))
-    with pytest.raises(ValueError, match="degree"):
-        SampleSettings(nodes=(5, 5, 3, 5), degree=(5, 3, 2, 4))
+    with pytest.raises(ValueError, match="kappa_degree"):
+        SampleSettings(kappa_nodes=5, kappa_degree=5)
+    with pytest.raises(ValueError, match="points = 30 must be >= 70"):
+        SampleSettings(points=30, degree=4)
     with pytest.raises(ValueError, match="walkers"):
         SampleSettings(walkers=4)
     with pytest.raises(ValueError, match="nothing to sample"):
@@ -149,3 +157,32 @@ def test_posterior_holds_the_truth_of_a_noisy_virtual_sample(emulated):
         s = post.summary[k]
         assert s["q025"] < TRUTH[k] < s["q975"], (k, s)
     assert json.dumps(post.correlation)  # serialisable
+
+
+def test_emulator_box_walk_points_and_edges():
+    prior = Prior(mu=(0.05, 0.5), kappa=(1e-4, 1e-2), g=(0.0, 0.97), gamma=(1.0, 4.0))
+    start = dict(mu=0.15, kappa=1e-3, g=0.7, gamma=2.0)
+    lo, hi = emulator_box(prior, start)
+    u0 = np.asarray(to_u(jnp.asarray(to_x(**start))))
+    np.testing.assert_allclose([hi[0] - u0[0], u0[0] - lo[0]], np.log(2.0), rtol=1e-12)
+    np.testing.assert_allclose([hi[3] - u0[3], u0[3] - lo[3]], np.log(4.0), rtol=1e-12)
+    assert lo[1] == 0.0 and hi[1] > 0.99 and (lo[2], hi[2]) == (1.0, 4.0)  # the mean cosines of g in [0, 0.97], Gamma in [1, 4]
+    # walk points: inside the box, and their (mu, g, Gamma) inside the prior
+    u = walk_points((lo, hi), prior, 50)
+    assert u.shape == (50, 4) and np.all((u[:, :3] >= lo[:3]) & (u[:, :3] <= hi[:3]))
+    x = np.asarray(from_u(jnp.asarray(u)))
+    plo, phi = prior.bounds()
+    assert np.all((x[:, :3] >= plo[:3] - 1e-9) & (x[:, :3] <= phi[:3] + 1e-9))
+    emu = Emulator(lo=jnp.asarray(lo), hi=jnp.asarray(hi), coef=jnp.zeros((1, 1, 2)), index=((0, 0, 0),), walk_dims=(0, 1, 2),
+                   model_error=jnp.zeros(2), mc_rel=jnp.zeros(2))
+    rng = np.random.default_rng(1)
+    middle = np.column_stack([rng.normal(u0[0], 0.05, 500), rng.uniform(0.3, 0.6, 500), rng.uniform(1.5, 3, 500),
+                              rng.normal(u0[3], 0.1, 500)])
+    x = lambda u: np.asarray(from_u(jnp.asarray(u)))
+    assert box_edges_touched(emu, x(middle)) == []
+    low_ltr = middle.copy()
+    low_ltr[:50, 0] = lo[0] + 0.01 * (hi[0] - lo[0])
+    assert box_edges_touched(emu, x(low_ltr)) == [(0, "low")]
+    high_mua = middle.copy()
+    high_mua[:50, 3] = hi[3] - 0.01 * (hi[3] - lo[3])
+    assert box_edges_touched(emu, x(high_mua)) == [(3, "high")]

@@ -128,12 +128,14 @@ def from_x(x) -> dict:
 
 @dataclasses.dataclass(frozen=True)
 class SampleSettings:
-    """The emulator's walks and nodes, and the sampler's budget (`SAMPLE_PRESETS`)."""
+    """The emulator's walks and basis, and the sampler's budget (`SAMPLE_PRESETS`)."""
 
-    photons: int = 4000  # per configuration and node
+    photons: int = 4000  # per configuration and walk point
     steps: int = 4000
-    nodes: tuple = (9, 9, 5, 9)  # per coordinate (log mu, g, Gamma, log kappa)
-    degree: tuple = (6, 6, 4, 8)  # Chebyshev degree per coordinate (< nodes: least squares smooths the MC noise)
+    points: int = 96  # walk points in the emulator's box (more than its basis: least squares smooths the MC noise)
+    degree: int = 4  # total Chebyshev degree in (log l_tr, <cos>, Gamma)
+    kappa_nodes: int = 7  # mu_a values per walk point (exact: the same walks)
+    kappa_degree: int = 5
     validation: int = 24  # random points where the emulator is checked against walks
     walkers: int = 32
     chunk: int = 500  # steps between convergence checks
@@ -144,21 +146,19 @@ class SampleSettings:
     seed: int = 0
 
     def __post_init__(self):
-        for k in ("photons", "steps", "validation", "chunk", "max_steps", "target_ess"):
+        for k in ("photons", "steps", "points", "degree", "kappa_degree", "validation", "chunk", "max_steps", "target_ess"):
             check_count(k, getattr(self, k))
         check_count("walkers", self.walkers, 8)
-        if len(self.nodes) != 4 or len(self.degree) != 4:
-            raise ValueError("nodes and degree must have 4 entries: log mu, g, Gamma, log kappa")
-        for n, d in zip(self.nodes, self.degree):
-            check_count("nodes", n, 2)
-            check_count("degree", d, 1)
-            if d >= n:
-                raise ValueError(f"degree = {d} must be < nodes = {n}")
+        check_count("kappa_nodes", self.kappa_nodes, 2)
+        if self.kappa_degree >= self.kappa_nodes:
+            raise ValueError(f"kappa_degree = {self.kappa_degree} must be < kappa_nodes = {self.kappa_nodes}")
+        if self.points < 2 * math.comb(self.degree + 3, 3):
+            raise ValueError(f"points = {self.points} must be >= {2 * math.comb(self.degree + 3, 3)}, twice the basis of degree {self.degree}")
         check_range("scale_max", self.scale_max, 0, 0.5, high_open=True)
 
 
 SAMPLE_PRESETS = {
-    "quick": SampleSettings(photons=1000, steps=3000, nodes=(7, 7, 4, 7), degree=(5, 5, 3, 6), validation=12,
+    "quick": SampleSettings(photons=1000, steps=3000, points=48, degree=3, kappa_nodes=5, kappa_degree=4, validation=12,
                             walkers=24, chunk=500, max_steps=4000, target_ess=300),
     "standard": SampleSettings(),
 }
@@ -180,126 +180,283 @@ def _chebyshev(t, degree: int, xp=np):
     return xp.stack(out[: degree + 1], axis=-1)
 
 
-def fit_series(values: np.ndarray, t: list, degree: list) -> np.ndarray:
-    """Least-squares Chebyshev coefficients of values (n_0, .., n_{k-1}, V) on
-    the tensor grid of nodes t[i] in [-1, 1]: separable, one axis at a time
-    (exact for a tensor grid); degree 0 on an axis of one node."""
-    coef = values
-    for i in range(len(t)):
-        if len(t[i]) > 1:
-            V = _chebyshev(np.asarray(t[i], float), degree[i])
-            coef = np.moveaxis(np.tensordot(np.linalg.pinv(V), np.moveaxis(coef, i, 0), axes=1), 0, i)
-    return coef
+def basis_indices(dims: int, degree: int) -> np.ndarray:
+    """Exponent tuples (M, dims) of the Chebyshev products of total degree <= degree."""
+    grid = np.stack(np.meshgrid(*[np.arange(degree + 1)] * dims, indexing="ij"), -1).reshape(-1, dims)
+    return grid[grid.sum(1) <= degree]
+
+
+def _basis(t, index, xp=np):
+    """Chebyshev products at t (P, dims) for exponents `index` (M, dims) -> (P, M)."""
+    d = int(index.max()) if index.size else 0
+    out = 1.0
+    for j in range(index.shape[1]):
+        out = out * _chebyshev(t[:, j], max(d, 1), xp)[:, index[:, j]]
+    return out if index.shape[1] else xp.ones((t.shape[0], 1))
+
+
+def fit_series(t_walk, t_kappa, values, index, kappa_degree: int) -> np.ndarray:
+    """Least-squares coefficients (M, kappa_degree + 1, V) of values (P, K, V)
+    at walk points t_walk (P, dims) in [-1, 1], each at kappa nodes t_kappa
+    (P, K): the basis is the Chebyshev products `index` in the walk
+    coordinates times T_0..T_kappa_degree in the kappa coordinate."""
+    P, K, V = values.shape
+    A = _basis(t_walk, index)  # (P, M)
+    B = _chebyshev(t_kappa.reshape(-1), kappa_degree).reshape(P, K, -1)  # (P, K, D)
+    design = (A[:, None, :, None] * B[:, :, None, :]).reshape(P * K, -1)
+    coef, *_ = np.linalg.lstsq(design, values.reshape(P * K, V), rcond=None)
+    return coef.reshape(A.shape[1], B.shape[2], V)
+
+
+def halton(count: int, dims: int, skip: int = 1) -> np.ndarray:
+    """The first `count` points of the Halton sequence in [0, 1)^dims (bases 2, 3, 5, 7):
+    an even, deterministic cover of a box."""
+    out = np.zeros((count, dims))
+    for j, base in enumerate((2, 3, 5, 7)[:dims]):
+        for i in range(count):
+            k, f, r = i + skip, 1.0, 0.0
+            while k:
+                f /= base
+                r += f * (k % base)
+                k //= base
+            out[i, j] = r
+    return out
+
+
+def to_u(x):
+    """Similarity coordinates u = (log l_tr, <cos>, Gamma, log mu_a) of x =
+    (log mu, g, Gamma, log kappa): <cos> the mean cosine, l_tr = mu / (1 -
+    <cos>) the transport mean free path (mm), mu_a = kappa / mu the absorption
+    per mm.  R and T of a thick plate depend on l_tr and mu_a mostly and on
+    <cos>, Gamma at fixed (l_tr, mu_a) weakly (the similarity relation), so a
+    box in u is small where the data are informative and a low degree
+    suffices where they are not."""
+    mc = ghg_mean_cosine(x[..., 1], x[..., 2])
+    return jnp.stack([x[..., 0] - jnp.log1p(-mc), mc, x[..., 2], x[..., 3] - x[..., 0]], axis=-1)
+
+
+def g_of(mean_cosine, gamma, iterations: int = 60):
+    """The g of a GHG phase function with that mean cosine and Gamma (bisection:
+    the mean cosine grows with g), clipped to [-G_MAX, G_MAX]."""
+    mc, gamma = jnp.broadcast_arrays(jnp.asarray(mean_cosine, jnp.float64), jnp.asarray(gamma, jnp.float64))
+
+    def step(_, ab):
+        a, b = ab
+        m = 0.5 * (a + b)
+        below = ghg_mean_cosine(m, gamma) < mc
+        return jnp.where(below, m, a), jnp.where(below, b, m)
+
+    a, b = lax.fori_loop(0, iterations, step, (jnp.full_like(mc, -G_MAX), jnp.full_like(mc, G_MAX)))
+    return 0.5 * (a + b)
+
+
+def from_u(u):
+    g = g_of(u[..., 1], u[..., 2])
+    log_mu = u[..., 0] + jnp.log1p(-u[..., 1])
+    return jnp.stack([log_mu, g, u[..., 2], u[..., 3] + log_mu], axis=-1)
+
+
+def _mean_cosine_range(prior: Prior) -> tuple[float, float]:
+    """The mean cosines the prior allows (over its g and Gamma boxes)."""
+    (g_lo, g_hi), (c_lo, c_hi) = prior.g, prior.gamma
+    mc = lambda g: [float(ghg_mean_cosine(jnp.float64(g), jnp.float64(c))) for c in (c_lo, c_hi)]
+    return min(mc(g_lo)), max(mc(g_hi))
+
+
+def emulator_box(prior: Prior, start: dict, widths=(2.0, 4.0)) -> tuple[np.ndarray, np.ndarray]:
+    """The emulator's box in u around a point fit: l_tr within a factor
+    widths[0], mu_a within widths[1], the mean cosine and Gamma over what the
+    prior allows (its walk points are only those inside the prior too)."""
+    lo_x, hi_x = prior.bounds()
+    x0 = to_x(start["mu"], start["kappa"], start["g"], start.get("gamma", lo_x[2]))
+    u0 = np.asarray(to_u(jnp.asarray(x0)), float)
+    mc_lo, mc_hi = _mean_cosine_range(prior)
+    lo = np.array([u0[0] - math.log(widths[0]), mc_lo, lo_x[2], u0[3] - math.log(widths[1])])
+    hi = np.array([u0[0] + math.log(widths[0]), mc_hi, hi_x[2], u0[3] + math.log(widths[1])])
+    return lo, hi
 
 
 class Emulator(eqx.Module):
-    """R_T, T_T of a scene's C configurations as Chebyshev series of x over a box."""
+    """R_T, T_T of a scene's C configurations as a Chebyshev series in the
+    similarity coordinates u (`to_u`) over a box: products of total degree
+    `degree` in the walk coordinates (log l_tr, <cos>, Gamma; Gamma left out
+    when fixed) times a series in log mu_a."""
 
-    lo: Array  # (4,) box in x
+    lo: Array  # (4,) box in u
     hi: Array
-    coef: Array  # (d_mu+1, d_g+1, d_gamma+1, d_kappa+1, 2C): of log R (C), then log T (C)
-    model_error: Array  # (2C,) relative, from `validate_emulator` (zeros before)
-    mc_rel: Array  # (2C,) RMS relative MC standard error of the node walks
+    coef: Array  # (M, kappa_degree + 1, 2C): of log R (C), then log T (C)
+    index: tuple = eqx.field(static=True)  # (M, walk dims) exponents, as nested tuples (hashable)
+    walk_dims: tuple = eqx.field(static=True)  # which of u[0..2] vary
+    model_error: Array = None  # (2C,) relative, from `validate_emulator`
+    mc_rel: Array = None  # (2C,) RMS relative MC standard error of the walks
+
+    def inside(self, x: Array) -> Array:
+        u = to_u(x)
+        return jnp.all((u >= self.lo[None]) & (u <= self.hi[None]), axis=-1)
 
     def __call__(self, x: Array) -> Array:
-        """(W, 4) -> (W, 2C): R_T's then T_T's."""
+        """(W, 4) of x -> (W, 2C): R_T's then T_T's."""
         span = jnp.where(self.hi > self.lo, self.hi - self.lo, 1.0)
-        t = jnp.clip(2 * (x - self.lo[None]) / span[None] - 1, -1, 1)
-        d = self.coef.shape[:4]
-        b = [_chebyshev(t[:, i], d[i] - 1, jnp) if d[i] > 1 else jnp.ones((x.shape[0], 1), x.dtype) for i in range(4)]
-        return jnp.exp(jnp.einsum("abcdv,wa,wb,wc,wd->wv", self.coef, *b))
+        t = jnp.clip(2 * (to_u(x) - self.lo[None]) / span[None] - 1, -1, 1)
+        A = _basis(t[:, list(self.walk_dims)], np.array(self.index, int).reshape(-1, len(self.walk_dims)), jnp)
+        B = _chebyshev(t[:, 3], self.coef.shape[1] - 1, jnp)
+        return jnp.exp(jnp.einsum("wm,wd,mdv->wv", A, B, self.coef))
 
 
 @eqx.filter_jit
 def _walk_values(scene: Scene, pts, kappas, photons):
     """R, T and their standard errors (P, K, C) at walk points (P, 3) of
-    (log mu, g, Gamma) and every kappa, one compiled call."""
+    (log mu, g, Gamma), each at its kappas (P, K), one compiled call."""
 
-    def one(p):
+    def one(a):
+        p, ks = a
         tally = scene_tally(scene, jnp.exp(p[0]), p[1], p[2], photons)
-        return jax.vmap(lambda k: model_values(scene, tally, k))(kappas)
+        return jax.vmap(lambda k: model_values(scene, tally, k))(ks)
 
-    return lax.map(one, pts)
+    return lax.map(one, (pts, kappas))
 
 
 # the settings a chain depends on; the budget (chunk, max_steps, target_ess) may
 # change between runs, so that an unconverged chain can be continued
-EMULATOR_FIELDS = ("photons", "steps", "nodes", "degree", "precision", "seed")
+EMULATOR_FIELDS = ("photons", "steps", "points", "degree", "kappa_nodes", "kappa_degree", "precision", "seed")
 CHAIN_FIELDS = EMULATOR_FIELDS + ("validation", "walkers", "scale_max")
+KAPPA_MAX = 0.5
+WALK_BATCH = 16  # walk points per compiled call
 
 
-def _digest(scene: Scene, prior: Prior, settings: SampleSettings) -> str:
+def _digest(scene: Scene, box, settings: SampleSettings) -> str:
     fields = {k: getattr(settings, k) for k in EMULATOR_FIELDS}
-    h = hashlib.sha256(json.dumps([prior.to_dict(), fields, [list(x) for x in scene.labels]]).encode())
-    for a in (scene.thickness, scene.R_E, scene.T_E, scene.n, jax.random.key_data(scene.key)):
+    h = hashlib.sha256(json.dumps([fields, [list(x) for x in scene.labels]]).encode())
+    for a in (*box, scene.thickness, scene.R_E, scene.T_E, scene.n, jax.random.key_data(scene.key)):
         h.update(np.asarray(a).tobytes())
     return h.hexdigest()[:16]
 
 
-def build_emulator(scene: Scene, prior: Prior, settings: SampleSettings, cache: str | None = None, progress=None) -> Emulator:
-    """Walk every node of the box (`SampleSettings.nodes`; one node in a fixed
-    coordinate) and fit the Chebyshev series.  `cache`: an .npz file of the
-    walks done so far (written after every slice of mu nodes, atomically), so
-    an interrupted build resumes; it is used only if it was made with the same
-    scene, prior and settings.  `progress(done, total)` after every slice."""
-    lo, hi = prior.bounds()
-    free = hi > lo
-    n = [settings.nodes[i] if free[i] else 1 for i in range(4)]
-    deg = [settings.degree[i] if free[i] else 0 for i in range(4)]
-    t = [_lobatto(n[i]) if n[i] > 1 else np.zeros(1) for i in range(4)]
-    x = [lo[i] + (t[i] + 1) / 2 * (hi[i] - lo[i]) for i in range(4)]
+def walk_points(box, prior: Prior, count: int) -> np.ndarray:
+    """`count` points u of the box (Halton, in the varying walk coordinates)
+    whose x lies in the prior: the walks go only where the posterior can."""
+    lo, hi = (np.asarray(b, float) for b in box)
+    lo_x, hi_x = prior.bounds()
+    dims = [i for i in range(3) if hi[i] > lo[i]]
+    out, skip = [], 1
+    while len(out) < count and skip < 10_000 * count:
+        h = halton(8 * count, len(dims), skip)
+        skip += 8 * count
+        u = np.tile(lo, (len(h), 1))
+        u[:, dims] = lo[dims] + h * (hi[dims] - lo[dims])
+        u[:, 3] = 0.5 * (lo[3] + hi[3])
+        x = np.asarray(from_u(jnp.asarray(u)), float)
+        ok = np.all((x[:, :3] >= lo_x[:3] - 1e-12) & (x[:, :3] <= hi_x[:3] + 1e-12), axis=-1)
+        out += list(u[ok])
+    if len(out) < count:
+        raise ValueError("the emulator's box and the prior barely overlap; widen the prior")
+    return np.array(out[:count])
+
+
+def build_emulator(scene: Scene, box, settings: SampleSettings, prior: Prior, cache: str | None = None, progress=None) -> Emulator:
+    """Walk `settings.points` points of `box` (lo, hi) in u that lie in the
+    prior (`walk_points`), each at `kappa_nodes` values of mu_a (Lobatto nodes
+    of the box's mu_a range, from the same walks), and fit the series.
+    `cache`: an .npz file of the walks done so far (written after every batch,
+    atomically), so an interrupted build resumes; used only if made with the
+    same scene, box and settings.  `progress(done, total)` after every batch."""
+    lo, hi = (np.asarray(b, float) for b in box)
+    walk_dims = tuple(i for i in range(3) if hi[i] > lo[i])
+    index = basis_indices(len(walk_dims), settings.degree)
+    u = walk_points((lo, hi), prior, settings.points)
+    t_k = _lobatto(settings.kappa_nodes)
+    log_mu_a = lo[3] + (t_k + 1) / 2 * (hi[3] - lo[3])
     C = len(scene.labels)
-    digest = _digest(scene, prior, settings)
-    values = np.full((n[0], n[1], n[2], n[3], 2 * C), np.nan)
-    rel = np.full((n[0], n[1], n[2], n[3], 2 * C), np.nan)
+    P, K = len(u), settings.kappa_nodes
+    digest = _digest(scene, (lo, hi), settings)
+    values, rel = np.full((P, K, 2 * C), np.nan), np.full((P, K, 2 * C), np.nan)
     if cache and os.path.exists(cache):
         with np.load(cache) as old:
             if str(old["digest"]) == digest:
                 values, rel = old["values"].copy(), old["rel"].copy()
-    kappas = jnp.asarray(np.exp(x[3]), jnp.float64 if scene.config.dtype == jnp.float64 else jnp.float32)
-    grid = np.array([(x[1][j], x[2][k]) for j in range(n[1]) for k in range(n[2])])
-    for i in range(n[0]):
-        if np.isfinite(values[i]).all():
+    pts = np.asarray(from_u(jnp.asarray(u)), float)[:, :3]  # (log mu, g, Gamma)
+    kappas = np.minimum(np.exp(pts[:, :1] + log_mu_a[None, :]), KAPPA_MAX)
+    batch = WALK_BATCH
+    for start in range(0, P, batch):
+        sl = slice(start, min(start + batch, P))
+        if np.isfinite(values[sl]).all():
             continue
-        pts = np.column_stack([np.full(len(grid), x[0][i]), grid])
-        R, T, Rs, Ts = (np.asarray(a, float) for a in _walk_values(scene, jnp.asarray(pts), kappas, jnp.asarray(settings.photons, jnp.int32)))
-        shape = (n[1], n[2], n[3], C)
-        values[i] = np.concatenate([R.reshape(shape), T.reshape(shape)], axis=-1)
-        rel[i] = np.concatenate([(Rs / R).reshape(shape), (Ts / T).reshape(shape)], axis=-1)
+        idx = np.arange(sl.start, sl.stop)
+        idx = np.concatenate([idx, np.full(batch - len(idx), idx[-1])])  # one shape: one compilation
+        out = _walk_values(scene, jnp.asarray(pts[idx]), jnp.asarray(kappas[idx], scene.config.dtype),
+                           jnp.asarray(settings.photons, jnp.int32))
+        R, T, Rs, Ts = (np.asarray(a, float)[: sl.stop - sl.start] for a in out)
+        values[sl] = np.concatenate([R, T], axis=-1)
+        rel[sl] = np.concatenate([Rs / R, Ts / T], axis=-1)
         if cache:
             tmp = f"{cache}.tmp.npz"
             np.savez(tmp, digest=digest, values=values, rel=rel)
             os.replace(tmp, cache)
         if progress:
-            progress(i + 1, n[0])
+            progress(sl.stop, P)
     if not (np.isfinite(values).all() and (values > 0).all()):
-        raise ValueError("the emulator's walks gave a zero or non-finite R or T inside the prior box; narrow the prior")
-    coef = fit_series(np.log(values), t, deg)
-    f64 = lambda a: jnp.asarray(a, jnp.float64 if jax.config.jax_enable_x64 else jnp.float32)
-    return Emulator(lo=f64(lo), hi=f64(hi), coef=f64(coef), model_error=f64(np.zeros(2 * C)),
-                    mc_rel=f64(np.sqrt(np.mean(rel**2, axis=(0, 1, 2, 3)))))
+        raise ValueError("the emulator's walks gave a zero or non-finite R or T inside its box; narrow the prior")
+    span = np.where(hi > lo, hi - lo, 1.0)
+    t = 2 * (u - lo) / span - 1
+    coef = fit_series(t[:, list(walk_dims)], np.broadcast_to(t_k, (P, K)), np.log(values), index, settings.kappa_degree)
+    f64 = lambda a: jnp.asarray(a, jnp.float64)
+    return Emulator(lo=f64(lo), hi=f64(hi), coef=f64(coef), index=tuple(map(tuple, index.tolist())), walk_dims=walk_dims, model_error=f64(np.zeros(2 * C)),
+                    mc_rel=f64(np.sqrt(np.mean(rel**2, axis=(0, 1)))))
+
+
+def check_points(emulator: Emulator, prior: Prior, count: int, seed: int) -> np.ndarray:
+    """`count` points x drawn uniformly from the emulator's box (in u) that
+    also lie in the prior's box: where the posterior can go."""
+    lo_x, hi_x = prior.bounds()
+    lo, hi = np.asarray(emulator.lo), np.asarray(emulator.hi)
+    rng = np.random.default_rng([seed, 7])
+    out = []
+    for _ in range(100):
+        x = np.asarray(from_u(jnp.asarray(lo + rng.uniform(size=(64 * count, 4)) * (hi - lo))), float)
+        out += [p for p in x if np.all((p >= lo_x) & (p <= hi_x))]
+        if len(out) >= count:
+            return np.array(out[:count])
+    raise ValueError("the emulator's box and the prior barely overlap; widen the prior")
+
+
+def compare_with_walks(emulator: Emulator, scene: Scene, xs, photons: int) -> np.ndarray:
+    """Relative discrepancy (P, 2C) of the emulator from walks at points x."""
+    out = []
+    for p in xs:  # one point per call: its own kappa
+        R, T, _, _ = _walk_values(scene, jnp.asarray(p[None, :3]), jnp.asarray(np.exp(p[None, 3:4]), scene.config.dtype),
+                                  jnp.asarray(photons, jnp.int32))
+        out.append(np.concatenate([np.asarray(R, float).ravel(), np.asarray(T, float).ravel()]))
+    emu = np.asarray(emulator(jnp.asarray(np.asarray(xs), emulator.coef.dtype)), float)
+    return emu / np.array(out) - 1
 
 
 def validate_emulator(emulator: Emulator, scene: Scene, prior: Prior, settings: SampleSettings) -> tuple[Emulator, dict]:
-    """The emulator against walks at `settings.validation` random points of the
-    box (seeded by `settings.seed`): returns the emulator with its
-    `model_error` set to the RMS relative discrepancy per value, and a report
-    (max and RMS over values, in units of the values' data uncertainty too)."""
-    lo, hi = prior.bounds()
-    rng = np.random.default_rng([settings.seed, 7])
-    pts = lo + rng.uniform(size=(settings.validation, 4)) * (hi - lo)
-    out = []
-    for p in pts:  # one point per call: the kappa axis holds the point's kappa
-        R, T, _, _ = _walk_values(scene, jnp.asarray(p[None, :3]), jnp.asarray(np.exp(p[3:4]), scene.config.dtype),
-                                  jnp.asarray(settings.photons, jnp.int32))
-        out.append(np.concatenate([np.asarray(R, float).ravel(), np.asarray(T, float).ravel()]))
-    direct = np.array(out)
-    emu = np.asarray(emulator(jnp.asarray(pts, emulator.coef.dtype)), float)
-    d = emu / direct - 1
+    """The emulator against walks at `settings.validation` points
+    (`check_points`, seeded by `settings.seed`): returns the emulator with its
+    `model_error` set to the RMS relative discrepancy per value, and a report."""
+    d = compare_with_walks(emulator, scene, check_points(emulator, prior, settings.validation, settings.seed), settings.photons)
     err = np.sqrt(np.mean(d**2, axis=0))
-    report = dict(points=int(len(pts)), rms=float(np.sqrt(np.mean(d**2))), max=float(np.max(np.abs(d))),
-                  per_value=[float(e) for e in err], mc_rel=[float(e) for e in np.asarray(emulator.mc_rel)])
+    report = dict(points=int(len(d)), rms=float(np.sqrt(np.mean(d**2))), max=float(np.max(np.abs(d))),
+                  per_value=[float(e) for e in err], mc_rel=[float(e) for e in np.asarray(emulator.mc_rel)],
+                  box_lo=[float(v) for v in np.asarray(emulator.lo)], box_hi=[float(v) for v in np.asarray(emulator.hi)])
     return eqx.tree_at(lambda e: e.model_error, emulator, jnp.asarray(err, emulator.coef.dtype)), report
+
+
+def box_edges_touched(emulator: Emulator, draws_x: np.ndarray, margin: float = 0.03, share: float = 0.02) -> list[tuple[int, str]]:
+    """Edges of the emulator's box that cut into the posterior: (coordinate,
+    'low'/'high') of l_tr (0) and mu_a (3) where more than `share` of the draws
+    lie within `margin` of the box's width from that edge (the other
+    coordinates' edges are the prior's)."""
+    u = np.asarray(to_u(jnp.asarray(draws_x)), float)
+    lo, hi = np.asarray(emulator.lo), np.asarray(emulator.hi)
+    out = []
+    for i in (0, 3):
+        w = hi[i] - lo[i]
+        if np.mean(u[:, i] < lo[i] + margin * w) > share:
+            out.append((i, "low"))
+        if np.mean(u[:, i] > hi[i] - margin * w) > share:
+            out.append((i, "high"))
+    return out
 
 
 # ----------------------------------------------------------------------------
@@ -326,9 +483,10 @@ class Likelihood(eqx.Module):
 
 
 @eqx.filter_jit
-def log_posterior(emulator: Emulator, like: Likelihood, x: Array) -> Array:
-    """(W, 4) -> (W,): log likelihood inside the prior box (flat there), -inf outside."""
-    inside = jnp.all((x >= emulator.lo[None]) & (x <= emulator.hi[None]), axis=-1)
+def log_posterior(emulator: Emulator, like: Likelihood, lo_x: Array, hi_x: Array, x: Array) -> Array:
+    """(W, 4) -> (W,): log likelihood inside the prior box (flat there) and the
+    emulator's, -inf outside (`box_edges_touched` says if that cut matters)."""
+    inside = jnp.all((x >= lo_x[None]) & (x <= hi_x[None]), axis=-1) & emulator.inside(x)
     return jnp.where(inside, like(emulator(x)), -jnp.inf)
 
 
@@ -360,11 +518,15 @@ def _ball(x0, lo, hi, free, walkers, rng):
     return np.clip(p, (lo + pad)[free], (hi - pad)[free])
 
 
-def _lp_function(emulator, like, lo, free):
+def _lp_function(emulator, like, prior: Prior):
+    lo, hi = prior.bounds()
+    free = prior.free
+    bounds = jnp.asarray(lo), jnp.asarray(hi)
+
     def lp(xs):
         X = np.tile(lo, (len(xs), 1))
         X[:, free] = xs
-        return np.asarray(log_posterior(emulator, like, jnp.asarray(X, emulator.coef.dtype)), float)
+        return np.asarray(log_posterior(emulator, like, *bounds, jnp.asarray(X)), float)
 
     return lp
 
@@ -418,7 +580,7 @@ def sample(emulator: Emulator, like: Likelihood, prior: Prior, start: dict, sett
     D, W = int(free.sum()), settings.walkers
     if D == 0:
         raise ValueError("prior: every parameter is fixed; nothing to sample")
-    lp = _lp_function(emulator, like, lo, free)
+    lp = _lp_function(emulator, like, prior)
     store = emcee.backends.HDFBackend(backend, name=name) if backend else emcee.backends.Backend()
     fresh = not store.initialized or store.iteration == 0
     if not fresh and store.shape != (W, D):
@@ -508,7 +670,7 @@ def multimodality(emulator: Emulator, like: Likelihood, prior: Prior, main: Post
     D, W = int(free.sum()), settings.walkers
     rng = np.random.default_rng([settings.seed, 13])
     p0 = lo[free] + rng.uniform(size=(W, D)) * (hi - lo)[free]
-    sampler = emcee.EnsembleSampler(W, D, _lp_function(emulator, like, lo, free), vectorize=True)
+    sampler = emcee.EnsembleSampler(W, D, _lp_function(emulator, like, prior), vectorize=True)
     sampler.run_mcmc(emcee.State(p0, random_state=np.random.RandomState(settings.seed + 1).get_state()), main.steps, progress=False)
     other = summarize(sampler.get_chain(), sampler.get_log_prob(), float(np.mean(sampler.acceptance_fraction)), prior, settings)
     shift = {k: abs(other.summary[k]["median"] - main.summary[k]["median"]) / max(main.summary[k]["sd"], 1e-300)

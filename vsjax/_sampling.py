@@ -26,11 +26,23 @@ import numpy as np
 
 from ._objective import PAPER_ANGLES, build_scene
 from ._posterior import (
-    CHAIN_FIELDS, NAMES, Likelihood, Prior, SampleSettings, build_emulator, multimodality, sample, validate_emulator,
+    CHAIN_FIELDS, NAMES, Likelihood, Prior, SampleSettings, box_edges_touched, build_emulator, compare_with_walks,
+    emulator_box, multimodality, sample, validate_emulator,
 )
 from ._version import __version__
 
 PREDICTIVE_DRAWS = 200
+# the emulator's first box: l_tr and mu_a within these factors of the point
+# fit's; where the posterior reaches an edge, the factor is squared, at most twice
+BOX_WIDTHS = (2.0, 4.0)
+MAX_WIDENINGS = 2
+BOX_NAMES = ("transport mean free path", "mean cosine", "Gamma", "absorption coefficient")
+
+
+def _flat_x(post) -> np.ndarray:
+    p = post.idata.posterior
+    return np.column_stack([np.log(p["mu"].values.ravel()), p["g"].values.ravel(), p["gamma"].values.ravel(),
+                            np.log(p["kappa"].values.ravel())])
 
 
 def _tag(wl: float) -> str:
@@ -64,7 +76,8 @@ def wavelength_entry(post, emu_report: dict, wl: float, wall_s: float) -> dict:
                     if a in post.summary[k]}
     entry.update(status=post.status, converged=post.converged, steps=post.steps, discard=post.discard,
                  acceptance=post.acceptance, correlation=post.correlation, multimodality=post.multimodality,
-                 emulator=dict(rms=emu_report["rms"], max=emu_report["max"], points=emu_report["points"]), wall_s=wall_s)
+                 emulator={k: emu_report[k] for k in ("rms", "max", "points", "at_posterior", "box_touched", "widths")},
+                 wall_s=wall_s)
     return entry
 
 
@@ -118,16 +131,10 @@ def sample_dataset(ds, starts: dict, settings: SampleSettings, *, out: str, gamm
                             photons=settings.photons, steps=settings.steps, seed=settings.seed, precision=settings.precision,
                             front=front, back=back)
         tag = _tag(wl)
-        emu = build_emulator(scene, pr, settings, cache=os.path.join(out, f"emulator_{tag}.npz"),
-                             progress=(lambda i, k: on_stage(wl, "emulator", i, k)) if on_stage else None)
-        emu, emu_report = validate_emulator(emu, scene, pr, settings)
-        if progress:
-            progress(f"{wl:g} nm: emulator vs walks at {emu_report['points']} points: RMS {emu_report['rms']:.3f}, max {emu_report['max']:.3f} relative")
-        like = Likelihood.of(scene, emu, settings.scale_max)
-        post = sample(emu, like, pr, s, settings, backend=os.path.join(out, "chains.h5"), name=tag,
-                      progress=(lambda i, k, e: on_stage(wl, "sample", i, k)) if on_stage else None)
-        if check_modes:
-            post.multimodality = multimodality(emu, like, pr, post, settings)
+        stage = (lambda st, i, k: on_stage(wl, st, i, k)) if on_stage else None
+        say = (lambda m: progress(f"{wl:g} nm: {m}")) if progress else None
+        post, emu, emu_report = sample_wavelength(scene, pr, s, settings, folder=out, tag=tag, check_modes=check_modes,
+                                                  progress=say, on_stage=stage)
         _predictive(post, emu, scene, settings)
         wall = time.perf_counter() - t0
         entry = wavelength_entry(post, emu_report, wl, wall)
@@ -144,6 +151,48 @@ def sample_dataset(ds, starts: dict, settings: SampleSettings, *, out: str, gamm
             m = entry["mean_cosine"]
             progress(f"{wl:g} nm: {post.status}; mean cosine {m['median']:.4f} [{m['q05']:.4f}, {m['q95']:.4f}] ({wall:.0f} s)")
     return doc
+
+
+def sample_wavelength(scene, prior: Prior, start: dict, settings: SampleSettings, *, folder: str | None = None,
+                      tag: str = "posterior", check_modes: bool = True, progress=None, on_stage=None):
+    """One wavelength: the emulator around `start` (`emulator_box`), checked
+    against walks, the chain, and, where the posterior reaches an edge of the
+    emulator's box in l_tr or mu_a, the box widened (that factor squared, at
+    most `MAX_WIDENINGS` times) and everything redone; then the emulator at
+    posterior draws against walks, and the multimodality check.  `folder`
+    keeps the emulator's walks and the chain (`chains.h5`, group `tag`) so an
+    interrupted run resumes.  **Returns:** (Posterior, Emulator, report)."""
+    widths = list(BOX_WIDTHS)
+    for attempt in range(MAX_WIDENINGS + 1):
+        name = tag if attempt == 0 else f"{tag}_box{attempt}"
+        emu = build_emulator(scene, emulator_box(prior, start, widths), settings, prior,
+                             cache=os.path.join(folder, f"emulator_{name}.npz") if folder else None,
+                             progress=(lambda i, k: on_stage("emulator", i, k)) if on_stage else None)
+        emu, report = validate_emulator(emu, scene, prior, settings)
+        if progress:
+            progress(f"emulator vs walks at {report['points']} points: RMS {report['rms']:.3f}, max {report['max']:.3f} relative")
+        like = Likelihood.of(scene, emu, settings.scale_max)
+        post = sample(emu, like, prior, start, settings, backend=os.path.join(folder, "chains.h5") if folder else None, name=name,
+                      progress=(lambda i, k, e: on_stage("sample", i, k)) if on_stage else None)
+        touched = box_edges_touched(emu, _flat_x(post))
+        grow = {i for i, _ in touched}
+        if not grow or attempt == MAX_WIDENINGS:
+            break
+        for i in grow:
+            widths[0 if i == 0 else 1] **= 2
+        if progress:
+            progress(f"the posterior reaches the emulator's box ({touched}); widening it to factors {widths}")
+    report.update(box_touched=[list(t) for t in touched], widths=widths)
+    if touched:
+        post.status += "; the emulator's box cuts the posterior at " + ", ".join(f"{BOX_NAMES[i]} {side}" for i, side in touched)
+        post.converged = False
+    xs = _flat_x(post)
+    xs = xs[np.random.default_rng([settings.seed, 19]).choice(len(xs), max(settings.validation // 2, 1), replace=False)]
+    d = compare_with_walks(emu, scene, xs, settings.photons)
+    report["at_posterior"] = dict(points=len(xs), rms=float(np.sqrt(np.mean(d**2))), max=float(np.max(np.abs(d))))
+    if check_modes:
+        post.multimodality = multimodality(emu, like, prior, post, settings)
+    return post, emu, report
 
 
 def _predictive(post, emu, scene, settings):

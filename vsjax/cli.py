@@ -422,6 +422,8 @@ def _prior_overrides(spec):
             lo, hi = (float(v) for v in rng.split(":"))
         except ValueError:
             raise UsageError(f"prior = {part!r}: give {name}=LOW:HIGH") from None
+        if not lo <= hi:
+            raise UsageError(f"prior {name} = ({lo:g}, {hi:g}): high must be >= low")
         out[name] = (lo, hi)
     return out
 
@@ -459,6 +461,7 @@ def _sample_job(args, out):
     from ._sampling import sample_dataset, starts_from_fit
 
     source = args.fit_or_data
+    prior, settings = _prior_overrides(args.prior), _sample_settings(args)  # bad options fail before any work
     if _is_fit_result(source):
         with xr.open_dataset(source, engine="h5netcdf") as f:
             res = f.load()
@@ -483,7 +486,6 @@ def _sample_job(args, out):
         starts = {w: v for w, v in starts.items() if w in keep}
         if not starts:
             raise UsageError(f"wavelengths = {args.wavelengths!r}: none of them was fitted")
-    settings = _sample_settings(args)
     try:
         from tqdm import tqdm
     except ImportError:
@@ -503,7 +505,7 @@ def _sample_job(args, out):
 
     try:
         doc = sample_dataset(
-            ds, starts, settings, out=out, gamma=args.gamma, prior=_prior_overrides(args.prior), angles=angles,
+            ds, starts, settings, out=out, gamma=args.gamma, prior=prior, angles=angles,
             plates=plates, source=src, n=args.n, front=_surface(front, "front"), back=_surface(back, "back"),
             face_specs=(front, back), check_modes=not args.no_modes, redo_unconverged=args.resume_unconverged,
             progress=lambda m: print(m, file=sys.stderr), on_stage=on_stage)
