@@ -25,7 +25,9 @@ import numpy as np
 
 import vsjax
 from vsjax._fit import FIT_PRESETS, fit_wavelength
+from vsjax._instrument import Goniometer
 from vsjax._objective import build_scene
+from vsjax._phase import ghg_mean_cosine
 from vsjax._posterior import SAMPLE_PRESETS, Prior
 from vsjax._sampling import sample_wavelength
 from vsjax._synth import Noise, synthesize
@@ -33,6 +35,8 @@ from vsjax._synth import Noise, synthesize
 PLATES = {"a": 0.3, "b": 0.5, "c": 0.8}
 PRIOR = Prior(mu=(0.08, 0.2), kappa=(2e-3, 2e-2), g=(0.5, 0.85), gamma=(1.2, 3.0))
 NAMES = ("mu", "kappa", "g", "gamma", "mean_cosine")
+# the data are integral R and T; a coarse goniometer keeps the synthesis cheap
+COARSE = Goniometer.from_points(np.arange(5.0, 90, 10.0), np.arange(30.0, 180, 60.0), incidence_deg=(0.0, 10.0, 20.0, 30.0, 45.0))
 
 
 def draw_truth(rng) -> dict:
@@ -44,8 +48,9 @@ def draw_truth(rng) -> dict:
 def one(i: int, settings, data_photons: int) -> dict:
     rng = np.random.default_rng([2026, i])
     truth = draw_truth(rng)
-    ds = synthesize(truth, [560.0], PLATES, goniometer=None, photons=data_photons, steps=settings.steps, seed=1000 + i,
-                    precision="float32", noise=Noise(rel=0.07, scale_max=0.03, seed=i))
+    ds = synthesize(truth, [560.0], PLATES, goniometer=COARSE, brdf_incidences=(10.0, 20.0, 30.0, 45.0), btdf_incidences=(0.0,),
+                    photons=data_photons, steps=settings.steps, seed=1000 + i, precision="float32",
+                    noise=Noise(rel=0.07, scale_max=0.03, seed=i))
     fs = dataclasses.replace(FIT_PRESETS["quick"], steps=settings.steps, seed=i)
     scene = build_scene(ds, 560.0, photons=fs.photons, steps=fs.steps, seed=i, precision="float32")
     mid_gamma = float(np.mean(PRIOR.gamma))
@@ -56,7 +61,7 @@ def one(i: int, settings, data_photons: int) -> dict:
     scene = build_scene(ds, 560.0, photons=s.photons, steps=s.steps, seed=i, precision=s.precision)
     post, _, report = sample_wavelength(scene, PRIOR, start, s, check_modes=False)
     p = post.idata.posterior
-    truth["mean_cosine"] = float(vsjax.ghg_mean_cosine(truth["g"], truth["gamma"]))
+    truth["mean_cosine"] = float(ghg_mean_cosine(np.float64(truth["g"]), np.float64(truth["gamma"])))
     out = dict(sample=i, truth=truth, status=post.status, emulator=report["rms"], at_posterior=report["at_posterior"]["rms"])
     for k in NAMES:
         v = p[k].values.ravel()

@@ -6,21 +6,30 @@ Protocol
   in g and Gamma (`Prior.around(fit)` is the default box; a bound pair with
   low == high fixes that parameter).  Coordinates x = (log mu, g, Gamma,
   log kappa), in which the prior is flat.
-- `Emulator` / `build_emulator(scene, prior, settings)`: the model's R_T, T_T
-  of every configuration of the scene as a tensor-product Chebyshev series in
-  x over the prior box, least-squares fitted to walks at Chebyshev-Lobatto
-  nodes.  Why: one walk of the paper's three plates costs 0.3 s at 1e3
-  photons on the 2-core CPU, and an effective sample size of 1000 needs about
-  1e5 evaluations; the emulator is evaluated for all walkers of a step in one
-  compiled call in well under a millisecond.  Kappa costs nothing: the walks
-  depend on (mu, g, Gamma) only and the counts by interaction number give R,
-  T at every kappa node exactly (`_estimate.integrals`).  Common random
-  numbers: every node walks with the scene's key, so the node values (and the
-  interpolant) are a deterministic function of the seed.
-- `validate_emulator`: at random points of the box the emulator against the
-  walks themselves (same key, same photons); the RMS relative discrepancy per
-  value is the emulator's model error.  It contains the MC error of the check
-  walks, so it over-counts the emulator's error by at most the MC error.
+- `Emulator` / `build_emulator(scene, box, settings, prior)`: the model's R_T,
+  T_T of every configuration of the scene as a least-squares Chebyshev series
+  in the similarity coordinates u = (log l_tr, <cos>, Gamma, log mu_a)
+  (`to_u`) over a box around the point fit (`emulator_box`).  Why an
+  emulator: one walk of the paper's three plates costs 0.3 s at 1e3 photons
+  on the 2-core CPU, and an effective sample size of 1000 needs about 1e5
+  evaluations; the emulator is evaluated for all walkers of a step in one
+  compiled call in well under a millisecond.  Why these coordinates: R and T
+  of thick plates depend mostly on the transport mean free path and the
+  absorption coefficient (the similarity relation), so the box is narrow in
+  those and a low degree suffices in the others; in (log mu, g) the same
+  accuracy needed a degree and node count that cost three times the walks
+  (measured: RMS error 5.5 percent at 405 walks against 2.9 percent at 196).
+  Walk points are Halton points of the box whose (mu, g, Gamma) lie in the
+  prior (`walk_points`), so no walk is spent where the posterior cannot go.
+  Kappa costs nothing: the walks depend on (mu, g, Gamma) only and the
+  counts by interaction number give R, T at every mu_a node exactly
+  (`_estimate.integrals`).  Common random numbers: every point walks with
+  the scene's key, so the emulator is a deterministic function of the seed.
+- `validate_emulator`: at random points of the box that lie in the prior, the
+  emulator against the walks themselves (same key, same photons); the RMS
+  relative discrepancy per value is the emulator's model error.  It contains
+  the MC error of the check walks, so it over-counts the emulator's error by
+  at most the MC error.
 - `Likelihood`: relative Gaussian errors, model / data - 1, with variance per
   value  rel^2 + scale_max^2 / 3 + e_model^2:  rel the dataset's declared
   relative uncertainty of that value; the paper's per-distribution scale factor
@@ -568,9 +577,11 @@ def _verdict(x, lo, hi) -> str:
 def sample(emulator: Emulator, like: Likelihood, prior: Prior, start: dict, settings: SampleSettings,
            backend: str | None = None, name: str = "posterior", progress=None) -> Posterior:
     """emcee with `settings.walkers` walkers from a ball around `start`
-    {mu, kappa, g, gamma}, in chunks of `settings.chunk` steps until every
-    parameter's bulk ESS (after a burn-in of a quarter of the chain) reaches
-    `settings.target_ess`, or `settings.max_steps`.  `backend`: an HDF5 file
+    {mu, kappa, g, gamma}, in chunks of `settings.chunk` steps until the chain
+    converges (`summarize`: after a burn-in of a quarter of the chain, every
+    parameter's bulk ESS reaches `settings.target_ess`, R-hat over walkers is
+    at most 1.01 and the kept steps are at least 50 autocorrelation times) or
+    `settings.max_steps` is reached.  `backend`: an HDF5 file
     (group `name`) that keeps the chain; a run found there with the same shape
     is continued.  `progress(steps, max_steps, min_ess)` after each chunk."""
     import emcee
@@ -591,19 +602,16 @@ def sample(emulator: Emulator, like: Likelihood, prior: Prior, start: dict, sett
     rng = np.random.default_rng([settings.seed, 11])
     x0 = to_x(start["mu"], start["kappa"], start["g"], start.get("gamma", lo[2]))
     state = emcee.State(_ball(x0, lo, hi, free, W, rng), random_state=np.random.RandomState(settings.seed).get_state()) if fresh else None
-    min_ess = 0.0
     while True:
         it = store.iteration
         if it > 0:
-            discard = it // 4
-            min_ess = min(_ess(_draws(store.get_chain()[discard:], lo, free), NAMES).values())
+            post = summarize(store.get_chain(), store.get_log_prob(), float(np.mean(store.accepted / it)), prior, settings)
             if progress:
-                progress(it, settings.max_steps, min_ess)
-            if min_ess >= settings.target_ess or it >= settings.max_steps:
-                break
+                progress(it, settings.max_steps, min(v["ess"] for v in post.summary.values() if v["ess"] is not None))
+            if post.converged or it >= settings.max_steps:
+                return post
         sampler.run_mcmc(state, min(settings.chunk, settings.max_steps - it), progress=False)
         state = None
-    return summarize(store.get_chain(), store.get_log_prob(), float(np.mean(store.accepted / store.iteration)), prior, settings)
 
 
 def summarize(chain, log_prob, acceptance, prior: Prior, settings: SampleSettings) -> Posterior:
@@ -659,10 +667,13 @@ def summarize(chain, log_prob, acceptance, prior: Prior, settings: SampleSetting
 
 def multimodality(emulator: Emulator, like: Likelihood, prior: Prior, main: Posterior, settings: SampleSettings) -> dict:
     """A second ensemble started from draws across the whole prior box, run
-    as long as the main chain: if it ends where the main one does (medians
-    within half a posterior sd, no walker stuck far below the best log
-    posterior), one mode is all the data allow; otherwise the verdict says
-    where the other walkers sit."""
+    as long as the main chain.  Its walkers that end within 10 of the best log
+    posterior (`JOIN_LP`) are compared with the main chain: medians within half
+    a posterior sd mean one mode carries the posterior.  Walkers that end lower
+    sit where the posterior density is below e^-10 of its peak: a local
+    maximum or a slow walker, with a negligible share of the probability
+    either way; the verdict counts them.  A second solution of comparable
+    probability shows as a shift of the joined walkers' medians."""
     import emcee
 
     lo, hi = prior.bounds()
@@ -672,18 +683,29 @@ def multimodality(emulator: Emulator, like: Likelihood, prior: Prior, main: Post
     p0 = lo[free] + rng.uniform(size=(W, D)) * (hi - lo)[free]
     sampler = emcee.EnsembleSampler(W, D, _lp_function(emulator, like, prior), vectorize=True)
     sampler.run_mcmc(emcee.State(p0, random_state=np.random.RandomState(settings.seed + 1).get_state()), main.steps, progress=False)
-    other = summarize(sampler.get_chain(), sampler.get_log_prob(), float(np.mean(sampler.acceptance_fraction)), prior, settings)
-    shift = {k: abs(other.summary[k]["median"] - main.summary[k]["median"]) / max(main.summary[k]["sd"], 1e-300)
+    chain, lp = sampler.get_chain(), sampler.get_log_prob()
+    best = max(float(np.max(main.idata.sample_stats["lp"].values)), float(np.max(lp)))
+    end = lp[-max(1, main.steps // 4):]
+    joined = np.median(end, axis=0) >= best - JOIN_LP
+    stuck = int(W - joined.sum())
+    if joined.sum() < 2:
+        return dict(verdict=f"inconclusive: only {int(joined.sum())} of {W} walkers started across the prior reached the best region",
+                    unimodal=False, median_shift_sd={}, stuck_walkers=stuck)
+    kept = chain[chain.shape[0] // 4:, joined]
+    draws = _draws(kept, lo, free)
+    shift = {k: abs(float(np.median(draws[k])) - main.summary[k]["median"]) / max(main.summary[k]["sd"], 1e-300)
              for k in main.correlation["names"]}
-    lp_end = sampler.get_log_prob()[-max(1, main.steps // 4):]
-    best = float(np.max(main.idata.sample_stats["lp"].values))
-    stuck = int(np.sum(np.median(lp_end, axis=0) < best - 10))
-    one = max(shift.values()) < 0.5 and stuck == 0
+    one = max(shift.values()) < 0.5
     if one:
-        verdict = "one mode: an ensemble started across the whole prior ends in the same place"
+        verdict = "one mode carries the posterior: an ensemble started across the whole prior ends in the same place"
+        if stuck:
+            verdict += (f" ({stuck} of {W} of its walkers stopped where the log posterior is more than {JOIN_LP:g} below its best, "
+                        "a negligible share of the probability)")
     else:
         worst = max(shift, key=shift.get)
-        verdict = (f"more than one mode suspected: an ensemble started across the prior ends with {worst}'s median "
-                   f"{shift[worst]:.1f} sd away and {stuck} of {W} walkers well below the best log posterior")
-    return dict(verdict=verdict, unimodal=bool(one), median_shift_sd={k: float(v) for k, v in shift.items()},
-                stuck_walkers=stuck, other_medians={k: other.summary[k]["median"] for k in NAMES})
+        verdict = (f"a second mode is suspected: walkers started across the prior reach the best log posterior with "
+                   f"{worst}'s median {shift[worst]:.1f} sd from the main chain's")
+    return dict(verdict=verdict, unimodal=bool(one), median_shift_sd={k: float(v) for k, v in shift.items()}, stuck_walkers=stuck)
+
+
+JOIN_LP = 10.0
