@@ -25,7 +25,7 @@ from vsjax._synth import Noise, add_noise, synthesize
 PLATES = {"a": 0.2, "b": 0.3, "c": 0.5}
 TRUTH = dict(mu=0.1, kappa=0.01, g=0.7, gamma=2.0)
 TINY = SampleSettings(photons=1000, steps=400, points=40, degree=3, kappa_nodes=5, kappa_degree=4, validation=8, walkers=16,
-                      chunk=100, max_steps=200, target_ess=10_000)
+                      thin=2, chunk=100, max_steps=200, target_ess=10_000)
 
 
 @pytest.fixture(scope="module")
@@ -91,6 +91,8 @@ def test_bad_prior_and_settings_name_the_field():
         SampleSettings(points=30, degree=4)
     with pytest.raises(ValueError, match="walkers"):
         SampleSettings(walkers=4)
+    with pytest.raises(ValueError, match="chunk = 1005 must be a multiple of thin = 10"):
+        SampleSettings(chunk=1005)
     with pytest.raises(ValueError, match="nothing to sample"):
         p = Prior(mu=(0.1, 0.1), kappa=(0.01, 0.01), g=(0.7, 0.7), gamma=(2.0, 2.0))
         sample(None, None, p, TRUTH, TINY)

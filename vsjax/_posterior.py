@@ -147,8 +147,9 @@ class SampleSettings:
     kappa_degree: int = 5
     validation: int = 24  # random points where the emulator is checked against walks
     walkers: int = 32
-    chunk: int = 500  # steps between convergence checks
-    max_steps: int = 20_000
+    thin: int = 10  # steps per stored sample (autocorrelation times are ~100-200 steps on the paper's plates)
+    chunk: int = 1000  # steps between convergence checks
+    max_steps: int = 40_000
     target_ess: int = 1000
     scale_max: float = 0.03  # the paper's per-distribution scale factor, up to 1.03
     precision: str = "float32"
@@ -159,6 +160,10 @@ class SampleSettings:
             check_count(k, getattr(self, k))
         check_count("walkers", self.walkers, 8)
         check_count("kappa_nodes", self.kappa_nodes, 2)
+        check_count("thin", self.thin)
+        for k in ("chunk", "max_steps"):
+            if getattr(self, k) % self.thin:
+                raise ValueError(f"{k} = {getattr(self, k)} must be a multiple of thin = {self.thin}")
         if self.kappa_degree >= self.kappa_nodes:
             raise ValueError(f"kappa_degree = {self.kappa_degree} must be < kappa_nodes = {self.kappa_nodes}")
         if self.points < 2 * math.comb(self.degree + 3, 3):
@@ -168,7 +173,7 @@ class SampleSettings:
 
 SAMPLE_PRESETS = {
     "quick": SampleSettings(photons=1000, steps=3000, points=48, degree=3, kappa_nodes=5, kappa_degree=4, validation=12,
-                            walkers=24, chunk=500, max_steps=4000, target_ess=300),
+                            walkers=24, chunk=1000, max_steps=8000, target_ess=300),
     "standard": SampleSettings(),
 }
 
@@ -385,16 +390,11 @@ def build_emulator(scene: Scene, box, settings: SampleSettings, prior: Prior, ca
                 values, rel = old["values"].copy(), old["rel"].copy()
     pts = np.asarray(from_u(jnp.asarray(u)), float)[:, :3]  # (log mu, g, Gamma)
     kappas = np.minimum(np.exp(pts[:, :1] + log_mu_a[None, :]), KAPPA_MAX)
-    batch = WALK_BATCH
-    for start in range(0, P, batch):
-        sl = slice(start, min(start + batch, P))
+    for start in range(0, P, WALK_BATCH):
+        sl = slice(start, min(start + WALK_BATCH, P))
         if np.isfinite(values[sl]).all():
             continue
-        idx = np.arange(sl.start, sl.stop)
-        idx = np.concatenate([idx, np.full(batch - len(idx), idx[-1])])  # one shape: one compilation
-        out = _walk_values(scene, jnp.asarray(pts[idx]), jnp.asarray(kappas[idx], scene.config.dtype),
-                           jnp.asarray(settings.photons, jnp.int32))
-        R, T, Rs, Ts = (np.asarray(a, float)[: sl.stop - sl.start] for a in out)
+        R, T, Rs, Ts = _walk_batch(scene, pts[sl], kappas[sl], settings.photons)
         values[sl] = np.concatenate([R, T], axis=-1)
         rel[sl] = np.concatenate([Rs / R, Ts / T], axis=-1)
         if cache:
@@ -428,22 +428,35 @@ def check_points(emulator: Emulator, prior: Prior, count: int, seed: int) -> np.
     raise ValueError("the emulator's box and the prior barely overlap; widen the prior")
 
 
-def compare_with_walks(emulator: Emulator, scene: Scene, xs, photons: int) -> np.ndarray:
-    """Relative discrepancy (P, 2C) of the emulator from walks at points x."""
-    out = []
-    for p in xs:  # one point per call: its own kappa
-        R, T, _, _ = _walk_values(scene, jnp.asarray(p[None, :3]), jnp.asarray(np.exp(p[None, 3:4]), scene.config.dtype),
-                                  jnp.asarray(photons, jnp.int32))
-        out.append(np.concatenate([np.asarray(R, float).ravel(), np.asarray(T, float).ravel()]))
-    emu = np.asarray(emulator(jnp.asarray(np.asarray(xs), emulator.coef.dtype)), float)
-    return emu / np.array(out) - 1
+def _walk_batch(scene: Scene, pts, kappas, photons: int):
+    """`_walk_values` on at most WALK_BATCH points, padded to that many so that
+    every batch (of a K) shares one compilation; (R, T, R_stderr, T_stderr),
+    each (points, K, C) numpy."""
+    n = len(pts)
+    idx = np.concatenate([np.arange(n), np.full(WALK_BATCH - n, n - 1)])
+    out = _walk_values(scene, jnp.asarray(pts[idx]), jnp.asarray(kappas[idx], scene.config.dtype), jnp.asarray(photons, jnp.int32))
+    return tuple(np.asarray(a, float)[:n] for a in out)
+
+
+def compare_with_walks(emulator: Emulator, scene: Scene, xs, settings: SampleSettings) -> np.ndarray:
+    """Relative discrepancy (P, 2C) of the emulator from walks at points x
+    (each at its own kappa, in the build's batch shape: no new compilation)."""
+    xs = np.asarray(xs, float)
+    direct = []
+    for start in range(0, len(xs), WALK_BATCH):
+        p = xs[start:start + WALK_BATCH]
+        kappas = np.repeat(np.exp(p[:, 3:4]), settings.kappa_nodes, axis=1)
+        R, T, _, _ = _walk_batch(scene, p[:, :3], kappas, settings.photons)
+        direct.append(np.concatenate([R[:, 0], T[:, 0]], axis=-1))
+    emu = np.asarray(emulator(jnp.asarray(xs, emulator.coef.dtype)), float)
+    return emu / np.concatenate(direct) - 1
 
 
 def validate_emulator(emulator: Emulator, scene: Scene, prior: Prior, settings: SampleSettings) -> tuple[Emulator, dict]:
     """The emulator against walks at `settings.validation` points
     (`check_points`, seeded by `settings.seed`): returns the emulator with its
     `model_error` set to the RMS relative discrepancy per value, and a report."""
-    d = compare_with_walks(emulator, scene, check_points(emulator, prior, settings.validation, settings.seed), settings.photons)
+    d = compare_with_walks(emulator, scene, check_points(emulator, prior, settings.validation, settings.seed), settings)
     err = np.sqrt(np.mean(d**2, axis=0))
     report = dict(points=int(len(d)), rms=float(np.sqrt(np.mean(d**2))), max=float(np.max(np.abs(d))),
                   per_value=[float(e) for e in err], mc_rel=[float(e) for e in np.asarray(emulator.mc_rel)],
@@ -512,7 +525,7 @@ class Posterior:
     correlation: dict  # {"names": [...], "matrix": [[...]]} of the free parameters and the mean cosine
     converged: bool
     status: str  # "converged" or "not converged: ..." (why)
-    steps: int  # steps per walker in the chain (burn-in included)
+    steps: int  # steps per walker in the chain (burn-in included; one in `thin` stored)
     discard: int  # burn-in steps left out of the summary
     acceptance: float
     multimodality: dict = dataclasses.field(default_factory=dict)
@@ -602,28 +615,32 @@ def sample(emulator: Emulator, like: Likelihood, prior: Prior, start: dict, sett
     rng = np.random.default_rng([settings.seed, 11])
     x0 = to_x(start["mu"], start["kappa"], start["g"], start.get("gamma", lo[2]))
     state = emcee.State(_ball(x0, lo, hi, free, W, rng), random_state=np.random.RandomState(settings.seed).get_state()) if fresh else None
+    thin = settings.thin
     while True:
-        it = store.iteration
+        it = store.iteration * thin  # steps
         if it > 0:
-            post = summarize(store.get_chain(), store.get_log_prob(), float(np.mean(store.accepted / it)), prior, settings)
+            post = summarize(store.get_chain(), store.get_log_prob(), float(np.mean(store.accepted / store.iteration)), prior, settings)
             if progress:
                 progress(it, settings.max_steps, min(v["ess"] for v in post.summary.values() if v["ess"] is not None))
             if post.converged or it >= settings.max_steps:
                 return post
-        sampler.run_mcmc(state, min(settings.chunk, settings.max_steps - it), progress=False)
+        sampler.run_mcmc(state, min(settings.chunk, settings.max_steps - it) // thin, thin_by=thin, progress=False)
         state = None
 
 
 def summarize(chain, log_prob, acceptance, prior: Prior, settings: SampleSettings) -> Posterior:
-    """A Posterior from an emcee chain (steps, walkers, free dims)."""
+    """A Posterior from an emcee chain (stored samples, walkers, free dims),
+    one sample per `settings.thin` steps; steps and autocorrelation times are
+    reported in steps."""
     import arviz as az
     import emcee
 
     lo, hi = prior.bounds()
     free = prior.free
-    steps = chain.shape[0]
-    discard = steps // 4
+    stored = chain.shape[0]
+    discard = stored // 4
     kept = chain[discard:]
+    steps = stored * settings.thin
     draws = _draws(kept, lo, free)
     free_names = [k for k in NAMES if k == "mean_cosine" or free[PARAMS.index(k)]]
     idata = az.from_dict(posterior=draws, sample_stats={"lp": np.ascontiguousarray(log_prob[discard:].T)})
@@ -641,7 +658,7 @@ def summarize(chain, log_prob, acceptance, prior: Prior, settings: SampleSetting
             entry.update(r_hat=None, ess=None, tau=None, verdict="fixed")
         else:
             tau = emcee.autocorr.integrated_time(draws[k].T[:, :, None], tol=0)[0]  # our own 50-tau rule below
-            entry.update(r_hat=float(rhat[k]), ess=ess[k], tau=float(tau))
+            entry.update(r_hat=float(rhat[k]), ess=ess[k], tau=float(tau) * settings.thin)
             if k in xs:
                 i = PARAMS.index(k)
                 entry["verdict"] = _verdict(xs[k].ravel(), lo[i], hi[i])
@@ -651,16 +668,18 @@ def summarize(chain, log_prob, acceptance, prior: Prior, settings: SampleSetting
     sampled = [k for k in NAMES if summary[k]["r_hat"] is not None]
     worst_rhat = max(summary[k]["r_hat"] for k in sampled)
     worst_ess = min(summary[k]["ess"] for k in sampled)
-    worst_tau = max(summary[k]["tau"] for k in sampled)
+    worst_tau = max(summary[k]["tau"] for k in sampled) / settings.thin  # in stored samples
     why = []
     if worst_ess < settings.target_ess:
         why.append(f"ESS {worst_ess:.0f} < target {settings.target_ess}")
     if worst_rhat > 1.01:
         why.append(f"R-hat {worst_rhat:.3f} > 1.01")
     if kept.shape[0] < 50 * worst_tau:
-        why.append(f"{kept.shape[0]} steps kept < 50 autocorrelation times ({worst_tau:.0f})")
+        why.append(f"{kept.shape[0] * settings.thin} steps kept < 50 autocorrelation times ({worst_tau * settings.thin:.0f} steps each)")
     status = "converged" if not why else "not converged: " + "; ".join(why)
-    idata.posterior.attrs.update(status=status, steps=int(steps), discard=int(discard), prior=json.dumps(prior.to_dict()))
+    discard *= settings.thin
+    idata.posterior.attrs.update(status=status, steps=int(steps), discard=int(discard), thin=int(settings.thin),
+                                 prior=json.dumps(prior.to_dict()))
     return Posterior(idata=idata, summary=summary, correlation=dict(names=free_names, matrix=corr.tolist()),
                      converged=not why, status=status, steps=int(steps), discard=int(discard), acceptance=float(acceptance))
 
@@ -682,10 +701,11 @@ def multimodality(emulator: Emulator, like: Likelihood, prior: Prior, main: Post
     rng = np.random.default_rng([settings.seed, 13])
     p0 = lo[free] + rng.uniform(size=(W, D)) * (hi - lo)[free]
     sampler = emcee.EnsembleSampler(W, D, _lp_function(emulator, like, prior), vectorize=True)
-    sampler.run_mcmc(emcee.State(p0, random_state=np.random.RandomState(settings.seed + 1).get_state()), main.steps, progress=False)
+    sampler.run_mcmc(emcee.State(p0, random_state=np.random.RandomState(settings.seed + 1).get_state()), main.steps // settings.thin,
+                     thin_by=settings.thin, progress=False)
     chain, lp = sampler.get_chain(), sampler.get_log_prob()
     best = max(float(np.max(main.idata.sample_stats["lp"].values)), float(np.max(lp)))
-    end = lp[-max(1, main.steps // 4):]
+    end = lp[-max(1, lp.shape[0] // 4):]
     joined = np.median(end, axis=0) >= best - JOIN_LP
     stuck = int(W - joined.sum())
     if joined.sum() < 2:

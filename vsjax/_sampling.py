@@ -188,7 +188,7 @@ def sample_wavelength(scene, prior: Prior, start: dict, settings: SampleSettings
         post.converged = False
     xs = _flat_x(post)
     xs = xs[np.random.default_rng([settings.seed, 19]).choice(len(xs), max(settings.validation // 2, 1), replace=False)]
-    d = compare_with_walks(emu, scene, xs, settings.photons)
+    d = compare_with_walks(emu, scene, xs, settings)
     report["at_posterior"] = dict(points=len(xs), rms=float(np.sqrt(np.mean(d**2))), max=float(np.max(np.abs(d))))
     if check_modes:
         post.multimodality = multimodality(emu, like, prior, post, settings)
