@@ -172,7 +172,12 @@ class SampleSettings:
 
 
 SAMPLE_PRESETS = {
-    "quick": SampleSettings(photons=1000, steps=3000, points=48, degree=3, kappa_nodes=5, kappa_degree=4, validation=12,
+    # quick: fewer walk points, a lower degree and a smaller sampler budget; not
+    # fewer photons: at 1e3 (3 percent MC error) the emulator's error, a field
+    # correlated across parameters, tilted the posterior and the 90 percent
+    # intervals held the truth in only 70-83 percent of 30 virtual samples
+    # (`benchmarks/calibration.py`)
+    "quick": SampleSettings(photons=4000, steps=3000, points=48, degree=3, kappa_nodes=5, kappa_degree=4, validation=12,
                             walkers=24, chunk=1000, max_steps=8000, target_ess=300),
     "standard": SampleSettings(),
 }
@@ -564,6 +569,12 @@ def _draws(chain_free, lo, free) -> dict:
 
 
 NAMES = ("mu", "kappa", "g", "gamma", "mean_cosine")
+# convergence: ESS at the target and the kept chain at least 50 autocorrelation
+# times (emcee's rule: the walkers of an ensemble are not independent chains,
+# so R-hat over them is a guard against walkers that never mixed, not the test;
+# measured on the bundled PMMA: R-hat of the undetermined Gamma still 1.012
+# after 40000 steps with an ESS of 3000)
+RHAT_MAX = 1.05
 
 
 def _ess(draws: dict, names) -> dict:
@@ -592,8 +603,9 @@ def sample(emulator: Emulator, like: Likelihood, prior: Prior, start: dict, sett
     """emcee with `settings.walkers` walkers from a ball around `start`
     {mu, kappa, g, gamma}, in chunks of `settings.chunk` steps until the chain
     converges (`summarize`: after a burn-in of a quarter of the chain, every
-    parameter's bulk ESS reaches `settings.target_ess`, R-hat over walkers is
-    at most 1.01 and the kept steps are at least 50 autocorrelation times) or
+    parameter's bulk ESS reaches `settings.target_ess`, the kept steps are at
+    least 50 autocorrelation times and R-hat over walkers is at most
+    `RHAT_MAX`) or
     `settings.max_steps` is reached.  `backend`: an HDF5 file
     (group `name`) that keeps the chain; a run found there with the same shape
     is continued.  `progress(steps, max_steps, min_ess)` after each chunk."""
@@ -672,8 +684,8 @@ def summarize(chain, log_prob, acceptance, prior: Prior, settings: SampleSetting
     why = []
     if worst_ess < settings.target_ess:
         why.append(f"ESS {worst_ess:.0f} < target {settings.target_ess}")
-    if worst_rhat > 1.01:
-        why.append(f"R-hat {worst_rhat:.3f} > 1.01")
+    if worst_rhat > RHAT_MAX:
+        why.append(f"R-hat {worst_rhat:.3f} > {RHAT_MAX}")
     if kept.shape[0] < 50 * worst_tau:
         why.append(f"{kept.shape[0] * settings.thin} steps kept < 50 autocorrelation times ({worst_tau * settings.thin:.0f} steps each)")
     status = "converged" if not why else "not converged: " + "; ".join(why)

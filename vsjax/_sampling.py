@@ -7,8 +7,9 @@
   configuration at 200 posterior draws, observed_data: R_E, T_E), with the
   summary, diagnostics, prior, settings, seed and version in its attributes:
   everything `vsjax report` needs, so a report never reruns a sampler;
-- `chains.h5`: emcee's backend, every step (group `<nm>`), for resuming;
-- `emulator_<nm>nm.npz`: the emulator's node walks so far, for resuming;
+- `chains.h5`: emcee's backend, one sample every `thin` steps with the
+  sampler's random state (group `<nm>nm`), for resuming;
+- `emulator_<nm>nm.npz`: the emulator's walks so far, for resuming;
 
 and after every wavelength `summary.json` (atomic).  A wavelength whose
 posterior file exists with the same data and settings is not redone; one
@@ -200,12 +201,9 @@ def _predictive(post, emu, scene, settings):
     import jax.numpy as jnp
     import xarray as xr
 
-    p = post.idata.posterior
-    flat = {k: p[k].values.ravel() for k in ("mu", "g", "gamma", "kappa")}
-    rng = np.random.default_rng([settings.seed, 17])
-    pick = rng.choice(flat["mu"].size, size=min(PREDICTIVE_DRAWS, flat["mu"].size), replace=False)
-    x = np.column_stack([np.log(flat["mu"][pick]), flat["g"][pick], flat["gamma"][pick], np.log(flat["kappa"][pick])])
-    v = np.asarray(emu(jnp.asarray(x, emu.coef.dtype)), float)
+    x = _flat_x(post)
+    pick = np.random.default_rng([settings.seed, 17]).choice(len(x), size=min(PREDICTIVE_DRAWS, len(x)), replace=False)
+    v = np.asarray(emu(jnp.asarray(x[pick], emu.coef.dtype)), float)
     C = len(scene.labels)
     cfg = [f"{a}@{b:g}" for a, b in scene.labels]
     pred = xr.Dataset({"R_T": (("chain", "draw", "config"), v[None, :, :C]), "T_T": (("chain", "draw", "config"), v[None, :, C:])},
