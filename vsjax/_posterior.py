@@ -178,7 +178,7 @@ SAMPLE_PRESETS = {
     # intervals held the truth in only 70-83 percent of 30 virtual samples
     # (`benchmarks/calibration.py`)
     "quick": SampleSettings(photons=4000, steps=3000, points=48, degree=3, kappa_nodes=5, kappa_degree=4, validation=12,
-                            walkers=24, chunk=1000, max_steps=8000, target_ess=300),
+                            walkers=24, chunk=1000, max_steps=20_000, target_ess=300),
     "standard": SampleSettings(),
 }
 

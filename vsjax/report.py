@@ -77,14 +77,14 @@ def plot_predictive(idata) -> Figure:
         lo, med, hi = np.quantile(draws, [0.05, 0.5, 0.95], axis=0)
         E = obs[f"{q}_E"].values
         err = E * obs[f"rel_uncertainty_{q}"].values
-        ax.fill_between(x, lo, hi, step="mid", color="C0", alpha=0.3, label="posterior predictive 5-95 %")
+        ax.fill_between(x, lo, hi, step="mid", color="C0", alpha=0.3, label="model at posterior draws, 5-95 %")
         ax.plot(x, med, drawstyle="steps-mid", color="C0", label="median")
         ax.errorbar(x, E, yerr=err, fmt="o", color="k", markersize=4, capsize=2, label="measured (declared 1 sigma)")
         ax.set_ylabel(q)
         ax.legend(fontsize="x-small")
     axes[1].set_xticks(x, cfg, rotation=60, fontsize="small")
     axes[1].set_xlabel("plate @ incidence (degrees)")
-    fig.suptitle("integral R and T: measured against the posterior predictive")
+    fig.suptitle("integral R and T: measured against the model at posterior draws (no noise added)")
     return fig
 
 
@@ -205,7 +205,8 @@ def write_report(result: str, out: str | None = None) -> str:
             f"<h2>{wl:g} nm</h2><p{cls}>{html.escape(entry['status'])}: {entry['steps']} steps per walker, the first "
             f"{entry['discard']} left out, acceptance {entry['acceptance']:.2f}.</p>",
             f"<p>Multimodality: {html.escape(mm.get('verdict', 'not checked'))}.</p>",
-            f"<p>Emulator against walks at {emu['points']} points: RMS {emu['rms']:.3f}, max {emu['max']:.3f} relative.</p>",
+            f"<p>Emulator against walks at {emu['points']} points of its box: RMS {emu['rms']:.3f}, max {emu['max']:.3f} relative; "
+            f"at {emu['at_posterior']['points']} posterior draws: RMS {emu['at_posterior']['rms']:.3f}.</p>",
             _table(rows, ["parameter", "median", "68 %", "90 %", "prior", "R-hat", "ESS", "tau", "verdict"]),
             "<h3>Correlations</h3>", _table(corr, [""] + [LABELS[a] for a in names]),
             f"<img src='corner_{tag}.png'><img src='predictive_{tag}.png'>",
