@@ -18,8 +18,9 @@ from vsjax._instrument import Goniometer
 from vsjax._objective import build_scene
 from vsjax._posterior import (
     Emulator, Likelihood, Prior, SampleSettings, _basis, _chebyshev, _lobatto, basis_indices, box_edges_touched, build_emulator,
-    emulator_box, fit_series, from_u, halton, sample, to_u, to_x, validate_emulator, walk_points,
+    emulator_box, fit_series, from_u, halton, sample, to_u, to_x, validate_emulator, walk_points, widened,
 )
+from vsjax._fit import G_MAX
 from vsjax._synth import Noise, add_noise, synthesize
 
 PLATES = {"a": 0.2, "b": 0.3, "c": 0.5}
@@ -168,13 +169,17 @@ def test_emulator_box_walk_points_and_edges():
     u0 = np.asarray(to_u(jnp.asarray(to_x(**start))))
     np.testing.assert_allclose([hi[0] - u0[0], u0[0] - lo[0]], np.log(2.0), rtol=1e-12)
     np.testing.assert_allclose([hi[3] - u0[3], u0[3] - lo[3]], np.log(4.0), rtol=1e-12)
-    assert lo[1] == 0.0 and hi[1] > 0.99 and (lo[2], hi[2]) == (1.0, 4.0)  # the mean cosines of g in [0, 0.97], Gamma in [1, 4]
-    # walk points: inside the box, and their (mu, g, Gamma) inside the prior
+    # the mean cosines of g in [0, 0.97] and Gamma in [1, 4], widened by a tenth of the widths
+    wide = widened(prior)
+    np.testing.assert_allclose([wide.g[0], wide.gamma[0], wide.gamma[1]], [-0.097, 0.7, 4.3], rtol=1e-12)
+    assert wide.g[1] == G_MAX and lo[1] < 0 and hi[1] > 0.99 and (lo[2], hi[2]) == (0.7, 4.3)
+    # walk points: inside the box, and their (mu, g, Gamma) inside the widened prior, some beyond the prior
     u = walk_points((lo, hi), prior, 50)
     assert u.shape == (50, 4) and np.all((u[:, :3] >= lo[:3]) & (u[:, :3] <= hi[:3]))
     x = np.asarray(from_u(jnp.asarray(u)))
-    plo, phi = prior.bounds()
+    plo, phi = wide.bounds()
     assert np.all((x[:, :3] >= plo[:3] - 1e-9) & (x[:, :3] <= phi[:3] + 1e-9))
+    assert np.any(x[:, 2] < 1.0) and np.any(x[:, 2] > 4.0)
     emu = Emulator(lo=jnp.asarray(lo), hi=jnp.asarray(hi), coef=jnp.zeros((1, 1, 2)), index=((0, 0, 0),), walk_dims=(0, 1, 2),
                    model_error=jnp.zeros(2), mc_rel=jnp.zeros(2))
     rng = np.random.default_rng(1)

@@ -285,11 +285,12 @@ def _mean_cosine_range(prior: Prior) -> tuple[float, float]:
 def emulator_box(prior: Prior, start: dict, widths=(2.0, 4.0)) -> tuple[np.ndarray, np.ndarray]:
     """The emulator's box in u around a point fit: l_tr within a factor
     widths[0], mu_a within widths[1], the mean cosine and Gamma over what the
-    prior allows (its walk points are only those inside the prior too)."""
-    lo_x, hi_x = prior.bounds()
-    x0 = to_x(start["mu"], start["kappa"], start["g"], start.get("gamma", lo_x[2]))
+    prior allows, widened by `WALK_MARGIN` (so are its walk points)."""
+    wide = widened(prior)
+    lo_x, hi_x = wide.bounds()
+    x0 = to_x(start["mu"], start["kappa"], start["g"], start.get("gamma", prior.gamma[0]))
     u0 = np.asarray(to_u(jnp.asarray(x0)), float)
-    mc_lo, mc_hi = _mean_cosine_range(prior)
+    mc_lo, mc_hi = _mean_cosine_range(wide)
     lo = np.array([u0[0] - math.log(widths[0]), mc_lo, lo_x[2], u0[3] - math.log(widths[1])])
     hi = np.array([u0[0] + math.log(widths[0]), mc_hi, hi_x[2], u0[3] + math.log(widths[1])])
     return lo, hi
@@ -351,11 +352,29 @@ def _digest(scene: Scene, box, settings: SampleSettings) -> str:
     return h.hexdigest()[:16]
 
 
+# the emulator's walks reach this share of the prior's width beyond its bounds:
+# a least-squares fit is least accurate at the edge of its points, and the
+# truth of 30 virtual samples missed the 90 percent interval most often near a
+# prior bound when the points stopped there
+WALK_MARGIN = 0.1
+
+
+def widened(prior: Prior, margin: float = WALK_MARGIN) -> Prior:
+    """The prior's box widened by `margin` of its width on every side (mu in
+    log; g within +-G_MAX, Gamma at least 0.2; kappa as it is)."""
+    (m0, m1), (g0, g1), (c0, c1) = prior.mu, prior.g, prior.gamma
+    f = (m1 / m0) ** margin
+    dg, dc = margin * (g1 - g0), margin * (c1 - c0)
+    return dataclasses.replace(prior, mu=(m0 / f, m1 * f), g=(max(g0 - dg, -G_MAX), min(g1 + dg, G_MAX)),
+                               gamma=(max(c0 - dc, 0.2), c1 + dc))
+
+
 def walk_points(box, prior: Prior, count: int) -> np.ndarray:
     """`count` points u of the box (Halton, in the varying walk coordinates)
-    whose x lies in the prior: the walks go only where the posterior can."""
+    whose x lies in the prior widened by `WALK_MARGIN`: the walks go only
+    where the posterior can, and a little beyond."""
     lo, hi = (np.asarray(b, float) for b in box)
-    lo_x, hi_x = prior.bounds()
+    lo_x, hi_x = widened(prior).bounds()
     dims = [i for i in range(3) if hi[i] > lo[i]]
     out, skip = [], 1
     while len(out) < count and skip < 10_000 * count:
