@@ -20,7 +20,6 @@ from vsjax._posterior import (
     Emulator, Likelihood, Prior, SampleSettings, _basis, _chebyshev, _lobatto, basis_indices, box_edges_touched, build_emulator,
     emulator_box, fit_series, from_u, halton, sample, to_u, to_x, validate_emulator, walk_points, widened,
 )
-from vsjax._fit import G_MAX
 from vsjax._synth import Noise, add_noise, synthesize
 
 PLATES = {"a": 0.2, "b": 0.3, "c": 0.5}
@@ -172,7 +171,7 @@ def test_emulator_box_walk_points_and_edges():
     # the mean cosines of g in [0, 0.97] and Gamma in [1, 4], widened by a tenth of the widths
     wide = widened(prior)
     np.testing.assert_allclose([wide.g[0], wide.gamma[0], wide.gamma[1]], [-0.097, 0.7, 4.3], rtol=1e-12)
-    assert wide.g[1] == G_MAX and lo[1] < 0 and hi[1] > 0.99 and (lo[2], hi[2]) == (0.7, 4.3)
+    assert wide.g[1] == 0.97 and lo[1] < 0 and hi[1] > 0.99 and (lo[2], hi[2]) == (0.7, 4.3)
     # walk points: inside the box, and their (mu, g, Gamma) inside the widened prior, some beyond the prior
     u = walk_points((lo, hi), prior, 50)
     assert u.shape == (50, 4) and np.all((u[:, :3] >= lo[:3]) & (u[:, :3] <= hi[:3]))

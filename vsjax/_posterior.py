@@ -357,15 +357,20 @@ def _digest(scene: Scene, box, settings: SampleSettings) -> str:
 # truth of 30 virtual samples missed the 90 percent interval most often near a
 # prior bound when the points stopped there
 WALK_MARGIN = 0.1
+# ... except towards g = 1, where R and T steepen: widening the default g prior
+# [0, 0.97] to 0.995 raised the emulator's error on the bundled PMMA from 1.5
+# to 4.7 percent
+G_WALK_MAX = 0.97
 
 
 def widened(prior: Prior, margin: float = WALK_MARGIN) -> Prior:
     """The prior's box widened by `margin` of its width on every side (mu in
-    log; g within +-G_MAX, Gamma at least 0.2; kappa as it is)."""
+    log; g not above G_WALK_MAX unless the prior is, Gamma at least 0.2; kappa
+    as it is)."""
     (m0, m1), (g0, g1), (c0, c1) = prior.mu, prior.g, prior.gamma
     f = (m1 / m0) ** margin
     dg, dc = margin * (g1 - g0), margin * (c1 - c0)
-    return dataclasses.replace(prior, mu=(m0 / f, m1 * f), g=(max(g0 - dg, -G_MAX), min(g1 + dg, G_MAX)),
+    return dataclasses.replace(prior, mu=(m0 / f, m1 * f), g=(max(g0 - dg, -G_MAX), max(g1, min(g1 + dg, G_WALK_MAX))),
                                gamma=(max(c0 - dc, 0.2), c1 + dc))
 
 
