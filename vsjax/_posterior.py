@@ -610,8 +610,10 @@ def _ess(draws: dict, names) -> dict:
 
 
 def _verdict(x, lo, hi) -> str:
-    """Is a free parameter determined, undetermined (posterior ~ prior) or
-    pushed against a bound (in coordinates x, flat prior on [lo, hi])?"""
+    """Is a free parameter constrained by the data, undetermined (its 90
+    percent interval spans most of the prior) or pushed against a bound (in
+    coordinates x, flat prior on [lo, hi])?  "Constrained" says only that the
+    data narrow it: the interval says how much."""
     w = hi - lo
     near_lo, near_hi = np.mean(x < lo + 0.05 * w), np.mean(x > hi - 0.05 * w)
     if near_lo > 0.15 or near_hi > 0.15:
@@ -619,7 +621,7 @@ def _verdict(x, lo, hi) -> str:
     q05, q95 = np.quantile(x, [0.05, 0.95])
     if q95 - q05 > 0.75 * w:
         return "undetermined: the 90 percent interval spans most of the prior"
-    return "determined"
+    return "constrained: the 90 percent interval is narrower than the prior"
 
 
 def sample(emulator: Emulator, like: Likelihood, prior: Prior, start: dict, settings: SampleSettings,
