@@ -20,7 +20,8 @@ Protocol
   accuracy needed a degree and node count that cost three times the walks
   (measured: RMS error 5.5 percent at 405 walks against 2.9 percent at 196).
   Walk points are Halton points of the box whose (mu, g, Gamma) lie in the
-  prior (`walk_points`), so no walk is spent where the posterior cannot go.
+  prior widened by a tenth (`walk_points`, `WALK_MARGIN`), so no walk is
+  spent far from where the posterior can go.
   Kappa costs nothing: the walks depend on (mu, g, Gamma) only and the
   counts by interaction number give R, T at every mu_a node exactly
   (`_estimate.integrals`).  Common random numbers: every point walks with
