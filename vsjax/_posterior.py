@@ -364,6 +364,12 @@ WALK_MARGIN = 0.1
 G_WALK_MAX = 0.97
 
 
+def _in_box(x, prior: Prior, dims=slice(None)) -> np.ndarray:
+    """Which rows of x (n, 4) lie in the prior's box, in coordinates `dims`."""
+    lo, hi = prior.bounds()
+    return np.all((x[:, dims] >= lo[dims] - 1e-12) & (x[:, dims] <= hi[dims] + 1e-12), axis=-1)
+
+
 def widened(prior: Prior, margin: float = WALK_MARGIN) -> Prior:
     """The prior's box widened by `margin` of its width on every side (mu in
     log; g not above G_WALK_MAX unless the prior is, Gamma at least 0.2; kappa
@@ -380,7 +386,7 @@ def walk_points(box, prior: Prior, count: int) -> np.ndarray:
     whose x lies in the prior widened by `WALK_MARGIN`: the walks go only
     where the posterior can, and a little beyond."""
     lo, hi = (np.asarray(b, float) for b in box)
-    lo_x, hi_x = widened(prior).bounds()
+    wide = widened(prior)
     dims = [i for i in range(3) if hi[i] > lo[i]]
     out, skip = [], 1
     while len(out) < count and skip < 10_000 * count:
@@ -390,8 +396,7 @@ def walk_points(box, prior: Prior, count: int) -> np.ndarray:
         u[:, dims] = lo[dims] + h * (hi[dims] - lo[dims])
         u[:, 3] = 0.5 * (lo[3] + hi[3])
         x = np.asarray(from_u(jnp.asarray(u)), float)
-        ok = np.all((x[:, :3] >= lo_x[:3] - 1e-12) & (x[:, :3] <= hi_x[:3] + 1e-12), axis=-1)
-        out += list(u[ok])
+        out += list(u[_in_box(x, wide, slice(0, 3))])
     if len(out) < count:
         raise ValueError("the emulator's box and the prior barely overlap; widen the prior")
     return np.array(out[:count])
@@ -446,13 +451,12 @@ def build_emulator(scene: Scene, box, settings: SampleSettings, prior: Prior, ca
 def check_points(emulator: Emulator, prior: Prior, count: int, seed: int) -> np.ndarray:
     """`count` points x drawn uniformly from the emulator's box (in u) that
     also lie in the prior's box: where the posterior can go."""
-    lo_x, hi_x = prior.bounds()
     lo, hi = np.asarray(emulator.lo), np.asarray(emulator.hi)
     rng = np.random.default_rng([seed, 7])
     out = []
     for _ in range(100):
         x = np.asarray(from_u(jnp.asarray(lo + rng.uniform(size=(64 * count, 4)) * (hi - lo))), float)
-        out += [p for p in x if np.all((p >= lo_x) & (p <= hi_x))]
+        out += list(x[_in_box(x, prior)])
         if len(out) >= count:
             return np.array(out[:count])
     raise ValueError("the emulator's box and the prior barely overlap; widen the prior")
@@ -600,6 +604,8 @@ NAMES = ("mu", "kappa", "g", "gamma", "mean_cosine")
 # measured on the bundled PMMA: R-hat of the undetermined Gamma still 1.012
 # after 40000 steps with an ESS of 3000)
 RHAT_MAX = 1.05
+# multimodality: walkers within this of the best log posterior have joined the main mode
+JOIN_LP = 10.0
 
 
 def _ess(draws: dict, names) -> dict:
@@ -766,5 +772,3 @@ def multimodality(emulator: Emulator, like: Likelihood, prior: Prior, main: Post
                    f"{worst}'s median {shift[worst]:.1f} sd from the main chain's")
     return dict(verdict=verdict, unimodal=bool(one), median_shift_sd={k: float(v) for k, v in shift.items()}, stuck_walkers=stuck)
 
-
-JOIN_LP = 10.0
