@@ -671,6 +671,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     try:
         args = build_parser().parse_args(argv)
+        from ._cache import enable_compile_cache
+
+        enable_compile_cache()
         return args.func(args)
     except UsageError as err:
         print(f"vsjax: error: {err}", file=sys.stderr)

@@ -1,0 +1,44 @@
+"""A persistent cache of compiled walks, so each machine compiles a scene once.
+
+Why: compiling the walks of a scene costs 5-15 s per variant on a CPU (rough
+faces, angular tallies), often more than the walks of a quick run, and every
+`vsjax` process would pay it again: a resumed fit, each command of a script.
+Measured (bundled PMMA, rough faces, 1e3 photons): first evaluation 5.3 s
+without the cache, 1.4 s from it, the results bitwise the same (the cached
+program is the one XLA compiled).
+
+`VSJAX_CACHE_DIR` chooses the folder (default `~/.cache/vsjax/xla`; `off`
+disables it).  A `JAX_COMPILATION_CACHE_DIR` the user has set wins.
+"""
+
+import os
+
+# programs that compile faster than this are not worth a file
+MIN_COMPILE_S = 0.5
+MAX_BYTES = 2 * 1024**3  # least recently used entries go beyond this
+
+
+def default_cache_dir() -> str | None:
+    path = os.environ.get("VSJAX_CACHE_DIR", os.path.join(os.path.expanduser("~"), ".cache", "vsjax", "xla"))
+    return None if path.strip().lower() in ("", "off", "none", "0") else path
+
+
+def enable_compile_cache(path: str | None = None) -> str | None:
+    """Point JAX's persistent compilation cache at `path` (default
+    `default_cache_dir()`); returns the folder in use, or None when off.
+    A folder that cannot be created leaves the cache off (compiling still works)."""
+    import jax
+
+    if jax.config.values.get("jax_compilation_cache_dir"):
+        return jax.config.values["jax_compilation_cache_dir"]
+    path = default_cache_dir() if path is None else path
+    if path is None:
+        return None
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError:
+        return None
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_COMPILE_S)
+    jax.config.update("jax_compilation_cache_max_size", MAX_BYTES)
+    return path
