@@ -101,14 +101,14 @@ def test_bad_prior_and_settings_name_the_field():
 def test_same_seed_same_chain_and_resumed_equals_uninterrupted(emulated, tmp_path):
     scene, prior, emu, _ = emulated
     like = Likelihood.of(scene, emu, TINY.scale_max)
-    full = sample(emu, like, prior, TRUTH, TINY, backend=str(tmp_path / "a.h5"))
-    again = sample(emu, like, prior, TRUTH, TINY, backend=str(tmp_path / "b.h5"))
+    full = sample(emu, like, prior, TRUTH, TINY, checkpoint=str(tmp_path / "a.npz"))
+    again = sample(emu, like, prior, TRUTH, TINY, checkpoint=str(tmp_path / "b.npz"))
     chain = lambda p: np.stack([p.idata.posterior[k].values for k in ("mu", "kappa", "g", "gamma")])
     np.testing.assert_array_equal(chain(full), chain(again))
     # interrupted after the first chunk (a budget of 100 steps), then resumed with the full budget
-    part = sample(emu, like, prior, TRUTH, dataclasses.replace(TINY, max_steps=100), backend=str(tmp_path / "c.h5"))
+    part = sample(emu, like, prior, TRUTH, dataclasses.replace(TINY, max_steps=100), checkpoint=str(tmp_path / "c.npz"))
     assert part.steps == 100
-    resumed = sample(emu, like, prior, TRUTH, TINY, backend=str(tmp_path / "c.h5"))
+    resumed = sample(emu, like, prior, TRUTH, TINY, checkpoint=str(tmp_path / "c.npz"))
     assert resumed.steps == full.steps == 200
     np.testing.assert_array_equal(chain(resumed), chain(full))
     # the budget was too small to converge, and the status says so

@@ -39,13 +39,16 @@ Protocol
   e_model the emulator's discrepancy above (the model's MC error and
   interpolation error, in quadrature).  The paper's angle weights are not used:
   the declared uncertainties say how good each value is.
-- `sample(emulator, likelihood, prior, start, settings, backend=...)`: emcee's
+- `sample(emulator, likelihood, prior, start, settings, checkpoint=...)`: emcee's
   affine-invariant ensemble, `vectorize=True` (all walkers of a step in one
   compiled call), walkers started in a small ball around the point fit, in
   chunks until every parameter's effective sample size reaches the target or
-  the step budget is spent.  The HDF5 backend stores every step with the
-  sampler's random state: an interrupted run resumes where it stopped, and the
-  resumed chain equals the uninterrupted one.
+  the step budget is spent.  After every chunk the chain and the sampler's
+  random state are written to an .npz checkpoint (atomically: a kill loses at
+  most the chunk being run, never the file; emcee's HDF5 backend writes every
+  step in place, and a SIGKILL mid-write can leave it unreadable); an
+  interrupted run resumes there, and the resumed chain equals the
+  uninterrupted one.
 - `Posterior`: the chain as `arviz.InferenceData` (mu, kappa, g, Gamma, mean
   cosine), the diagnostics (R-hat over walkers, bulk ESS, emcee's
   autocorrelation time) and a convergence verdict.
@@ -65,6 +68,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array, lax
 
+from ._files import replace_atomically
 from ._fit import G_MAX
 from ._objective import Scene, model_values, scene_tally
 from ._phase import ghg_mean_cosine
@@ -433,9 +437,7 @@ def build_emulator(scene: Scene, box, settings: SampleSettings, prior: Prior, ca
         values[sl] = np.concatenate([R, T], axis=-1)
         rel[sl] = np.concatenate([Rs / R, Ts / T], axis=-1)
         if cache:
-            tmp = f"{cache}.tmp.npz"
-            np.savez(tmp, digest=digest, values=values, rel=rel)
-            os.replace(tmp, cache)
+            replace_atomically(cache, lambda tmp: np.savez(tmp, digest=digest, values=values, rel=rel), ".tmp.npz")
         if progress:
             progress(sl.stop, P)
     if not (np.isfinite(values).all() and (values > 0).all()):
@@ -631,17 +633,43 @@ def _verdict(x, lo, hi) -> str:
     return "constrained: the 90 percent interval is narrower than the prior"
 
 
+def _load_chain(path: str | None, W: int, D: int):
+    """An emcee memory backend holding the checkpoint at `path` (empty if none)."""
+    import emcee
+
+    store = emcee.backends.Backend()
+    store.reset(W, D)
+    if path and os.path.exists(path):
+        with np.load(path) as f:
+            if f["chain"].shape[1:] != (W, D):
+                raise ValueError(f"checkpoint {path}: holds a chain of {f['chain'].shape[1:]} (walkers, dims), "
+                                 f"not ({W}, {D}); remove it or choose another --out")
+            store.chain, store.log_prob, store.accepted = (np.array(f[k]) for k in ("chain", "log_prob", "accepted"))
+            store.iteration = len(store.chain)
+            store.random_state = ("MT19937", np.array(f["rng_keys"]), int(f["rng_pos"]), int(f["rng_has_gauss"]),
+                                  float(f["rng_gauss"]))
+    return store
+
+
+def _save_chain(store, path: str):
+    it = store.iteration
+    _, keys, pos, has_gauss, gauss = store.random_state
+    replace_atomically(path, lambda tmp: np.savez(
+        tmp, chain=store.chain[:it], log_prob=store.log_prob[:it], accepted=store.accepted,
+        rng_keys=keys, rng_pos=pos, rng_has_gauss=has_gauss, rng_gauss=gauss), ".tmp.npz")
+
+
 def sample(emulator: Emulator, like: Likelihood, prior: Prior, start: dict, settings: SampleSettings,
-           backend: str | None = None, name: str = "posterior", progress=None) -> Posterior:
+           checkpoint: str | None = None, progress=None) -> Posterior:
     """emcee with `settings.walkers` walkers from a ball around `start`
     {mu, kappa, g, gamma}, in chunks of `settings.chunk` steps until the chain
     converges (`summarize`: after a burn-in of a quarter of the chain, every
     parameter's bulk ESS reaches `settings.target_ess`, the kept steps are at
     least 50 autocorrelation times and R-hat over walkers is at most
     `RHAT_MAX`) or
-    `settings.max_steps` is reached.  `backend`: an HDF5 file
-    (group `name`) that keeps the chain; a run found there with the same shape
-    is continued.  `progress(steps, max_steps, min_ess)` after each chunk."""
+    `settings.max_steps` is reached.  `checkpoint`: an .npz file that keeps
+    the chain after every chunk (module docstring); a chain found there is
+    continued.  `progress(steps, max_steps, min_ess)` after each chunk."""
     import emcee
 
     lo, hi = prior.bounds()
@@ -650,12 +678,8 @@ def sample(emulator: Emulator, like: Likelihood, prior: Prior, start: dict, sett
     if D == 0:
         raise ValueError("prior: every parameter is fixed; nothing to sample")
     lp = _lp_function(emulator, like, prior)
-    store = emcee.backends.HDFBackend(backend, name=name) if backend else emcee.backends.Backend()
-    fresh = not store.initialized or store.iteration == 0
-    if not fresh and store.shape != (W, D):
-        raise ValueError(f"backend {backend}: holds a chain of shape {store.shape}, not ({W}, {D}); remove it or choose another --out")
-    if fresh:
-        store.reset(W, D)
+    store = _load_chain(checkpoint, W, D)
+    fresh = store.iteration == 0
     sampler = emcee.EnsembleSampler(W, D, lp, vectorize=True, backend=store)
     rng = np.random.default_rng([settings.seed, 11])
     x0 = to_x(start["mu"], start["kappa"], start["g"], start.get("gamma", lo[2]))
@@ -671,6 +695,8 @@ def sample(emulator: Emulator, like: Likelihood, prior: Prior, start: dict, sett
                 return post
         sampler.run_mcmc(state, min(settings.chunk, settings.max_steps - it) // thin, thin_by=thin, progress=False)
         state = None
+        if checkpoint:
+            _save_chain(store, checkpoint)
 
 
 def summarize(chain, log_prob, acceptance, prior: Prior, settings: SampleSettings) -> Posterior:

@@ -7,8 +7,8 @@
   configuration at 200 posterior draws, observed_data: R_E, T_E), with the
   summary, diagnostics, prior, settings, seed and version in its attributes:
   everything `vsjax report` needs, so a report never reruns a sampler;
-- `chains.h5`: emcee's backend, one sample every `thin` steps with the
-  sampler's random state (group `<nm>nm`), for resuming;
+- `chain_<nm>nm.npz`: the chain so far, one sample every `thin` steps, with
+  the sampler's random state, for resuming;
 - `emulator_<nm>nm.npz`: the emulator's walks so far, for resuming;
 
 and after every wavelength `summary.json` (atomic).  A wavelength whose
@@ -25,6 +25,7 @@ import time
 
 import numpy as np
 
+from ._files import replace_atomically, write_text
 from ._objective import PAPER_ANGLES, build_scene
 from ._posterior import (
     CHAIN_FIELDS, NAMES, Likelihood, Prior, SampleSettings, box_edges_touched, build_emulator, compare_with_walks,
@@ -57,17 +58,11 @@ def _digest_of(ds, record: dict) -> str:
 
 
 def _write_json_atomic(doc, path):
-    tmp = f"{path}.tmp"
-    with open(tmp, "w") as f:
-        json.dump(doc, f, indent=1)
-    os.replace(tmp, path)
+    write_text(path, json.dumps(doc, indent=1))
 
 
 def _save_idata(idata, path):
-    tmp = f"{path}.tmp"
-    idata.to_netcdf(tmp, engine="h5netcdf")
-    os.replace(tmp, path)
-
+    replace_atomically(path, lambda tmp: idata.to_netcdf(tmp, engine="h5netcdf"))
 
 def wavelength_entry(post, emu_report: dict, wl: float, wall_s: float) -> dict:
     """The JSON of one wavelength (design.md: per parameter median, q05, q95, r_hat, ess)."""
@@ -161,7 +156,7 @@ def sample_wavelength(scene, prior: Prior, start: dict, settings: SampleSettings
     emulator's box in l_tr or mu_a, the box widened (that factor squared, at
     most `MAX_WIDENINGS` times) and everything redone; then the emulator at
     posterior draws against walks, and the multimodality check.  `folder`
-    keeps the emulator's walks and the chain (`chains.h5`, group `tag`) so an
+    keeps the emulator's walks and the chain (`chain_<tag>.npz`) so an
     interrupted run resumes.  **Returns:** (Posterior, Emulator, report)."""
     widths = list(BOX_WIDTHS)
     for attempt in range(MAX_WIDENINGS + 1):
@@ -173,7 +168,7 @@ def sample_wavelength(scene, prior: Prior, start: dict, settings: SampleSettings
         if progress:
             progress(f"emulator vs walks at {report['points']} points: RMS {report['rms']:.3f}, max {report['max']:.3f} relative")
         like = Likelihood.of(scene, emu, settings.scale_max)
-        post = sample(emu, like, prior, start, settings, backend=os.path.join(folder, "chains.h5") if folder else None, name=name,
+        post = sample(emu, like, prior, start, settings, checkpoint=os.path.join(folder, f"chain_{name}.npz") if folder else None,
                       progress=(lambda i, k, e: on_stage("sample", i, k)) if on_stage else None)
         touched = box_edges_touched(emu, _flat_x(post))
         grow = {i for i, _ in touched}

@@ -57,6 +57,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._estimate import forward
+from ._files import replace_atomically
 from ._fit import DEFAULT_START, FitSettings, PointFit, fit_chi2, fit_wavelength
 from ._interface import AbstractFace, Smooth
 from ._objective import PAPER_ANGLES, build_scene, goniometer_for, normal_btdf_rings, shape_unusable
@@ -264,9 +265,7 @@ def _result_dataset(wl, labels, done: dict, settings: dict, digest: str, gamma_s
 
 
 def _write_atomic(res, out):
-    tmp = f"{out}.tmp"
-    res.to_netcdf(tmp, engine="h5netcdf")
-    os.replace(tmp, out)
+    replace_atomically(out, lambda tmp: res.to_netcdf(tmp, engine="h5netcdf"))
 
 
 def _load_done(out, digest):

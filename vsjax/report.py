@@ -25,6 +25,8 @@ import os
 import numpy as np
 from matplotlib.figure import Figure
 
+from ._files import save_figure, write_text
+
 LABELS = dict(mu="mu (mm)", kappa="kappa", g="g", gamma="Gamma", mean_cosine="mean cosine")
 ORDER = ("mu", "kappa", "g", "gamma", "mean_cosine")
 
@@ -135,8 +137,8 @@ def _fit_report(path, out) -> str:
 
     with xr.open_dataset(path, engine="h5netcdf") as f:
         res = f.load()
-    plot_fit_spectra(res).savefig(os.path.join(out, "fit_spectra.png"), dpi=110)
-    plot_fit_integrals(res).savefig(os.path.join(out, "fit_integrals.png"), dpi=110)
+    save_figure(plot_fit_spectra(res), os.path.join(out, "fit_spectra.png"), 110)
+    save_figure(plot_fit_integrals(res), os.path.join(out, "fit_integrals.png"), 110)
     rows = [[f"{w:g}"] + [_fmt(float(res[k].values[i])) for k in ("mu", "kappa", "g", "gamma", "mean_cosine", "phi")]
             + [str(res["status"].values[i])] for i, w in enumerate(res["wavelength_nm"].values) if bool(res["done"].values[i])]
     parts = [f"<p>fit result {html.escape(os.path.abspath(path))}, vsjax {html.escape(str(res.attrs.get('vsjax_version')))}, "
@@ -144,8 +146,7 @@ def _fit_report(path, out) -> str:
              _table(rows, ["nm", "mu (mm)", "kappa", "g", "Gamma", "mean cosine", "Phi", "status"]),
              "<img src='fit_spectra.png'><img src='fit_integrals.png'>"]
     page = os.path.join(out, "report.html")
-    with open(page, "w") as f:
-        f.write(_page("vsjax point fit", parts))
+    write_text(page, _page("vsjax point fit", parts))
     return page
 
 
@@ -174,21 +175,21 @@ def write_report(result: str, out: str | None = None) -> str:
              "Likelihood: relative Gaussian errors at the declared accuracy, the per-distribution scale factor and the "
              "emulator's error in quadrature; flat priors in log mu, log kappa, g and Gamma over the box below.</p>"]
     if len(posteriors) > 1:
-        plot_posterior_spectra(posteriors).savefig(os.path.join(out, "posterior_spectra.png"), dpi=110)
+        save_figure(plot_posterior_spectra(posteriors), os.path.join(out, "posterior_spectra.png"), 110)
         parts.append("<h2>Spectra</h2><img src='posterior_spectra.png'>")
     if os.path.exists(os.path.join(result, "fit.nc")):
         from .plot import plot_fit_spectra
         import xarray as xr
 
         with xr.open_dataset(os.path.join(result, "fit.nc"), engine="h5netcdf") as f:
-            plot_fit_spectra(f.load()).savefig(os.path.join(out, "fit_spectra.png"), dpi=110)
+            save_figure(plot_fit_spectra(f.load()), os.path.join(out, "fit_spectra.png"), 110)
         parts.append("<h2>Point fit</h2><img src='fit_spectra.png'>")
     for wl, idata in sorted(posteriors.items()):
         entry = json.loads(idata.posterior.attrs["summary"])
         prior = json.loads(idata.posterior.attrs["prior"])
         tag = f"{wl:g}nm"
-        plot_corner(idata).savefig(os.path.join(out, f"corner_{tag}.png"), dpi=100)
-        plot_predictive(idata).savefig(os.path.join(out, f"predictive_{tag}.png"), dpi=100)
+        save_figure(plot_corner(idata), os.path.join(out, f"corner_{tag}.png"), 100)
+        save_figure(plot_predictive(idata), os.path.join(out, f"predictive_{tag}.png"), 100)
         rows = []
         for k in ORDER:
             e = entry[k]
@@ -212,8 +213,5 @@ def write_report(result: str, out: str | None = None) -> str:
             f"<img src='corner_{tag}.png'><img src='predictive_{tag}.png'>",
         ]
     page = os.path.join(out, "report.html")
-    tmp = f"{page}.tmp"
-    with open(tmp, "w") as f:
-        f.write(_page("vsjax posterior report", parts))
-    os.replace(tmp, page)
+    write_text(page, _page("vsjax posterior report", parts))
     return page
