@@ -68,7 +68,7 @@ def wavelength_entry(post, emu_report: dict, wl: float, wall_s: float) -> dict:
     """The JSON of one wavelength (design.md: per parameter median, q05, q95, r_hat, ess)."""
     entry = {"wavelength_nm": float(wl)}
     for k in NAMES:
-        entry[k] = {a: post.summary[k][a] for a in ("median", "q05", "q16", "q84", "q95", "sd", "r_hat", "ess", "tau", "verdict")
+        entry[k] = {a: post.summary[k][a] for a in ("median", "q025", "q05", "q16", "q84", "q95", "q975", "sd", "r_hat", "ess", "tau", "verdict")
                     if a in post.summary[k]}
     entry.update(status=post.status, converged=post.converged, steps=post.steps, discard=post.discard,
                  acceptance=post.acceptance, correlation=post.correlation, multimodality=post.multimodality,

@@ -325,9 +325,16 @@ def _print_fit(res):
 
 
 def _fit(args) -> int:
-    ds = _load(args.data, args.n)
     import os
 
+    from ._files import check_output
+
+    if args.out:
+        try:
+            check_output(args.out, "out", 10, folder=False)
+        except ValueError as err:
+            raise UsageError(str(err)) from None
+    ds = _load(args.data, args.n)
     res = _run_fit(ds, args, args.out, data_path=os.path.abspath(args.data))
     print(json.dumps(_fit_json(res)) if args.json else "", end="\n" if args.json else "")
     if not args.json:
@@ -335,38 +342,141 @@ def _fit(args) -> int:
     return 0
 
 
+DEMO_WAVELENGTHS = "460:660:50"  # 560 nm and two either side, across the spectrum
+DEMO_SAMPLED = "560"
+# what the demo's folder needs (measured: about 15 MiB for the default demo)
+DEMO_MIB = 100
+# seconds per fitted wavelength, for the Gamma search, per sampled wavelength
+# (bundled PMMA, rough faces, 2 cores; README "The demo"): the time-left estimate
+DEMO_COSTS = {"quick": (25.0, 150.0, 90.0), "standard": (90.0, 600.0, 240.0)}
+
+
+class _Stages:
+    """The demo's stages on stderr: what runs, the time so far, and an estimate
+    of the time left from `cost` (seconds per stage on the 2-core machine of
+    the README's table), scaled by this machine's pace once a minute of that
+    estimate has been done."""
+
+    def __init__(self, cost: dict):
+        self.cost, self.t0, self.done_cost = dict(cost), time.perf_counter(), 0.0
+
+    def start(self, name: str, text: str):
+        self.name = name
+        elapsed = time.perf_counter() - self.t0
+        pace = elapsed / self.done_cost if self.done_cost >= 60 else 1.0
+        left = pace * sum(self.cost.values())
+        print(f"demo: {text} (elapsed {elapsed:.0f} s, about {left / 60:.1f} min left)", file=sys.stderr)
+
+    def finish(self):
+        self.done_cost += self.cost.pop(self.name, 0.0)
+
+
+def _demo_costs(preset, n_fit, n_sampled, relief, search) -> dict:
+    per_fit, per_search, per_sample = DEMO_COSTS[preset]
+    return dict(validate=2.0, relief=10.0 if relief else 0.0, fit=per_search * search + per_fit * n_fit, model=20.0,
+                sample=per_sample * n_sampled, report=10.0 + 5.0 * n_sampled)
+
+
+def _model_distributions(res, ds, wl, front, back, photons):
+    """The fitted model's BRDF and BTDF on the dataset's instrument at `wl` (the
+    paper's figure 2 analogue): a virtual measurement without noise."""
+    from ._dataset import host_index
+    from ._objective import goniometer_for
+    from ._synth import synthesize
+
+    i = int(np.flatnonzero(np.asarray(res["wavelength_nm"].values, float) == wl)[0])
+    fitted = {k: float(res[k].values[i]) for k in ("mu", "kappa", "g", "gamma")}
+    plates = {str(p): float(h) for p, h in zip(ds["plate"].values, ds["thickness_mm"].values)}
+    inc = [float(x) for x in ds["incidence_deg"].values]
+    return synthesize(fitted, [wl], plates, n=float(host_index(ds, wl)), front=front, back=back, goniometer=goniometer_for(ds),
+                      brdf_incidences=[a for a in inc if a > 0], btdf_incidences=inc, photons=photons, steps=4000)
+
+
 def _demo(args) -> int:
     import os
 
+    from ._dataset import validate
+    from ._files import check_output, save_figure, write_text
     from ._peak import plot_peaks
     from .data import default_dataset_path
-    from .plot import plot_fit_spectra
+    from .plot import plot_fit_distributions, plot_fit_integrals, plot_fit_spectra
+    from .report import write_report
 
-    os.makedirs(args.out, exist_ok=True)
-    ds = _load(default_dataset_path())
+    out = args.out
+    data = args.data or default_dataset_path()
+    try:
+        check_output(out, "out", DEMO_MIB)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    settings = _sample_settings(args)  # bad options fail before any work
+    ds = _load(data)
+    wl_all = [float(w) for w in ds["wavelength_nm"].values]
+    if args.full:
+        args.wavelengths = ",".join(f"{w:g}" for w in wl_all)
+    fit_wl = _wavelength_list(args.wavelengths, "wavelengths")
+    sampled = fit_wl if args.full else _wavelength_list(args.sample_wavelengths, "sample-wavelengths") if args.sample_wavelengths else []
+    missing = [w for w in sampled if w not in fit_wl]
+    if missing:
+        raise UsageError(f"sample-wavelengths = {args.sample_wavelengths!r}: {missing} nm are not among the fitted {args.wavelengths}")
+    recovered = "recovered" in (args.front, args.back)
+    stages = _Stages(_demo_costs(args.preset, len(fit_wl), len(sampled), recovered, args.gamma is None))
+
+    stages.start("validate", f"checking {data}")
+    rep = validate(data)
+    write_text(os.path.join(out, "validation.json"), json.dumps(rep.to_dict(), indent=1))
+    print(f"demo: {len(rep.errors)} errors, {len(rep.warnings)} warnings (validation.json)", file=sys.stderr)
+    stages.finish()
     relief = None
-    if args.front == "recovered" or args.back == "recovered":
+    if recovered:
         # the paper's first step: the relief from the specular peak (thinnest
         # plate, all wavelengths), summarised by its RMS slope as a Beckmann relief
+        stages.start("relief", "the faces' relief from the specular peak")
         relief = _recover(ds)
-        plot_peaks(relief).savefig(os.path.join(args.out, "peaks.png"), dpi=120)
+        save_figure(plot_peaks(relief), os.path.join(out, "peaks.png"), 120)
         spec = f"beckmann:{relief.alpha_rms:.5f}"
         print(f"relief from the specular peak: RMS slope {relief.alpha_rms:.4f} -> {spec}", file=sys.stderr)
         args.front = spec if args.front == "recovered" else args.front
         args.back = spec if args.back == "recovered" else args.back
-    res = _run_fit(ds, args, os.path.join(args.out, "fit.nc"))
-    fig = plot_fit_spectra(res, ds)
-    fig.savefig(os.path.join(args.out, "spectra.png"), dpi=120)
+        stages.finish()
+    front, back = _surface(args.front, "front"), _surface(args.back, "back")
+    stages.start("fit", f"point fits at {len(fit_wl)} wavelengths" + (", Gamma searched at 560 nm" if args.gamma is None else ""))
+    res = _run_fit(ds, args, os.path.join(out, "fit.nc"), data_path=os.path.abspath(data))
+    save_figure(plot_fit_spectra(res, ds), os.path.join(out, "spectra.png"), 120)
+    save_figure(plot_fit_integrals(res), os.path.join(out, "fit_integrals.png"), 110)
+    stages.finish()
+    centre = min(fit_wl, key=lambda w: abs(w - 560.0))
+    stages.start("model", f"the fitted BRDF/BTDF at {centre:g} nm against the measured ones")
+    model = _model_distributions(res, ds, centre, front, back, photons=4 * _fit_settings(args).photons)
+    figures = []
+    for plate in (str(p) for p in ds["plate"].values):
+        for q in ("BRDF", "BTDF"):
+            name = f"fit_{q.lower()}_{plate}_{centre:g}nm.png"
+            save_figure(plot_fit_distributions(ds, model, plate, centre, q, log=True), os.path.join(out, name), 110)
+            figures.append(name)
+    stages.finish()
     doc = _fit_json(res)
-    doc["out"] = args.out
+    if sampled:
+        stages.start("sample", f"posteriors at {', '.join(f'{w:g}' for w in sampled)} nm (Gamma {'fixed' if args.gamma else 'sampled'})")
+        rec = json.loads(res.attrs["settings"])
+        starts = {w: v for w, v in _starts(res).items() if w in sampled}
+        doc["posteriors"] = _sample_starts(ds, starts, settings, out, args, rec, (args.front, args.back))["wavelengths"]
+        stages.finish()
+    stages.start("report", "the report")
+    page = write_report(out) if sampled else write_report(os.path.join(out, "fit.nc"))
+    stages.finish()
+    doc.update(out=out, report=page, figures=figures)
     if relief is not None:
         doc["relief"] = {k: v for k, v in _relief_json(relief).items() if k not in ("theta_m_deg", "density")}
     if args.json:
         print(json.dumps(doc))
     else:
         _print_fit(res)
-        print(f"results and figures in {args.out}")
-    return 0
+        if sampled:
+            _print_sample(dict(wavelengths=doc["posteriors"]))
+        print(f"results and figures in {out}; open {page}")
+    if args.preset == "quick":
+        print("demo: quick preset (fewer photons, smaller posterior samples): for a first look, not for final numbers", file=sys.stderr)
+    return 0 if all(e["converged"] for e in doc.get("posteriors", [])) else EXIT_NOT_CONVERGED
 
 
 def _recover(ds, args_plate=None):
@@ -450,6 +560,12 @@ def _sample_settings(args):
         raise UsageError(str(err)) from None
 
 
+def _starts(res) -> dict:
+    from ._sampling import starts_from_fit
+
+    return starts_from_fit(res)
+
+
 def _sample_job(args, out):
     """The point fit if needed, then the posteriors into folder `out`: the
     summary document."""
@@ -458,10 +574,14 @@ def _sample_job(args, out):
 
     import xarray as xr
 
-    from ._sampling import sample_dataset, starts_from_fit
+    from ._files import check_output
 
     source = args.fit_or_data
     prior, settings = _prior_overrides(args.prior), _sample_settings(args)  # bad options fail before any work
+    try:
+        check_output(out, "out", 50)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
     if _is_fit_result(source):
         with xr.open_dataset(source, engine="h5netcdf") as f:
             res = f.load()
@@ -469,23 +589,31 @@ def _sample_job(args, out):
         if not data:
             raise UsageError(f"{source}: a fit result without the path of its data; give --data")
         ds = _load(data, args.n)
-        rec = json.loads(res.attrs["settings"])
-        front, back, src, angles, plates = rec["front"], rec["back"], rec["source"], rec["angles"], rec["plates"]
     else:
         ds = _load(source, args.n)
-        front, back, src, angles, plates = args.front, args.back, args.source, [10.0, 20.0, 30.0, 45.0], None
         fit_args = argparse.Namespace(
             wavelengths=args.wavelengths, gamma=args.gamma, gamma_grid=args.gamma_grid, per_wavelength_gamma=False,
-            preset=args.preset, photons=None, steps=None, seed=args.seed, method=None, precision=None, source=src,
-            n=args.n, front=front, back=back, joint_shape="auto")
-        os.makedirs(out, exist_ok=True)
+            preset=args.preset, photons=None, steps=None, seed=args.seed, method=None, precision=None, source=args.source,
+            n=args.n, front=args.front, back=args.back, joint_shape="auto")
         res = _run_fit(ds, fit_args, os.path.join(out, "fit.nc"), data_path=os.path.abspath(source))
-    starts = starts_from_fit(res)
+    starts = _starts(res)
     if args.wavelengths:
         keep = set(_wavelength_list(args.wavelengths, "wavelengths"))
         starts = {w: v for w, v in starts.items() if w in keep}
         if not starts:
             raise UsageError(f"wavelengths = {args.wavelengths!r}: none of them was fitted")
+    args.prior_bounds = prior
+    rec = json.loads(res.attrs["settings"])
+    faces = (rec["front"], rec["back"]) if _is_fit_result(source) else (args.front, args.back)  # a table keeps its file
+    return _sample_starts(ds, starts, settings, out, args, rec, faces)
+
+
+def _sample_starts(ds, starts, settings, out, args, rec, faces):
+    """Posteriors at the point fits `starts` into folder `out`, with the scene
+    of the fit whose settings record is `rec` (source, angles, plates) and the
+    faces `faces` (front, back: command-line spellings)."""
+    from ._sampling import sample_dataset
+
     try:
         from tqdm import tqdm
     except ImportError:
@@ -504,17 +632,16 @@ def _sample_job(args, out):
         bars[key].update(done - bars[key].n)
 
     try:
-        doc = sample_dataset(
-            ds, starts, settings, out=out, gamma=args.gamma, prior=prior, angles=angles,
-            plates=plates, source=src, n=args.n, front=_surface(front, "front"), back=_surface(back, "back"),
-            face_specs=(front, back), check_modes=not args.no_modes, redo_unconverged=args.resume_unconverged,
-            progress=lambda m: print(m, file=sys.stderr), on_stage=on_stage)
+        return sample_dataset(
+            ds, starts, settings, out=out, gamma=args.gamma, prior=getattr(args, "prior_bounds", None), angles=rec["angles"],
+            plates=rec["plates"], source=rec["source"], n=args.n, front=_surface(faces[0], "front"),
+            back=_surface(faces[1], "back"), face_specs=faces, check_modes=not args.no_modes,
+            redo_unconverged=args.resume_unconverged, progress=lambda m: print(m, file=sys.stderr), on_stage=on_stage)
     except ValueError as err:
         raise UsageError(str(err)) from None
     finally:
         for b in bars.values():
             b.close()
-    return doc
 
 
 def _print_sample(doc):
@@ -557,7 +684,7 @@ def _report(args) -> int:
 _JOINT = {"auto": "auto", "on": True, "off": False}
 
 
-def _add_fit_options(p, preset_default: str, wavelengths=None, gamma_grid="1.5,2,2.5,3,3.5", face="smooth"):
+def _add_fit_options(p, preset_default: str, wavelengths=None, gamma_grid="1.5,2,2.5,3,3.5", face="smooth", presets=None):
     from ._fit import FIT_PRESETS, METHODS
 
     p.add_argument("--gamma", type=float, help="fix Gamma (> 0); without it Gamma is searched as in the paper")
@@ -570,7 +697,7 @@ def _add_fit_options(p, preset_default: str, wavelengths=None, gamma_grid="1.5,2
                    help="fit the thinnest plate's normal-incidence BTDF shape with the integrals (auto: in the Gamma search, elsewhere if h/mu <= 6)")
     p.add_argument("--front", default=face, help="front face of every plate: smooth, beckmann:A, ggx:A, table:FILE")
     p.add_argument("--back", default=face, help="back face of every plate")
-    p.add_argument("--preset", choices=sorted(FIT_PRESETS), default=preset_default, help="speed/accuracy (see README)")
+    p.add_argument("--preset", choices=sorted(presets or FIT_PRESETS), default=preset_default, help="speed/accuracy (see README)")
     p.add_argument("--method", choices=METHODS, help="profile (kappa profiled, 2-D Nelder-Mead) or nelder-mead (the paper's 3-D)")
     p.add_argument("--photons", type=int, help="photons per configuration at the end of a search")
     p.add_argument("--steps", type=int, help="most steps per photon")
@@ -623,10 +750,19 @@ def build_parser() -> argparse.ArgumentParser:
     _add_fit_options(fit, "standard")
     fit.set_defaults(func=_fit)
 
-    demo = sub.add_parser("demo", help="the main job on the bundled virtual PMMA dataset")
-    demo.add_argument("--out", default="vsjax-demo", help="folder for the result file and figures")
+    demo = sub.add_parser("demo", help="the main job on the bundled virtual PMMA dataset: validate, fit, sample, report")
+    demo.add_argument("--out", default="vsjax-demo", help="folder for the results, figures and report (an existing one is resumed)")
+    demo.add_argument("--data", help="another dataset for the same job (default: the bundled virtual PMMA)")
+    demo.add_argument("--full", action="store_true", help="fit and sample every wavelength of the dataset")
+    demo.add_argument("--sample-wavelengths", default=DEMO_SAMPLED, help="posteriors at these fitted wavelengths (nm; '' for none)")
+    demo.add_argument("--ess", type=int, help="target effective sample size of the posteriors")
+    demo.add_argument("--max-steps", type=int, help="most sampler steps per walker")
+    demo.add_argument("--walkers", type=int, help="emcee walkers (>= 8)")
+    demo.add_argument("--no-modes", action="store_true", help="skip the multimodality check's second ensemble")
     # faces: the relief recovered from the specular peak, as the paper does
-    _add_fit_options(demo, "quick", wavelengths="560,570", gamma_grid="1.5,2.5,3.5", face="recovered")
+    _add_fit_options(demo, "quick", wavelengths=DEMO_WAVELENGTHS, gamma_grid="1.5,2.5,3.5", face="recovered",
+                     presets=("quick", "standard"))
+    demo.set_defaults(resume_unconverged=False, prior_bounds=None)
 
     rel = sub.add_parser("relief", help="the front-face relief from the specular peak of the BRDF")
     rel.add_argument("data", help="dataset file (.csv or .nc) with BRDF at 10 (and 20, 30) degrees")

@@ -1,0 +1,32 @@
+"""The research notebooks run from top to bottom (their cells assert their key
+numbers), and each .ipynb is built from its reviewed source in notebooks/src."""
+
+import pathlib
+
+import nbformat
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent / "notebooks"
+NOTEBOOKS = sorted(p.name for p in ROOT.glob("[0-9]*.ipynb"))
+
+
+def test_every_source_has_its_notebook_up_to_date():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("build", ROOT / "src" / "build.py")
+    build = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(build)
+    sources = sorted(ROOT.glob("src/[0-9]*.py"))
+    assert [p.stem + ".ipynb" for p in sources] == NOTEBOOKS and NOTEBOOKS
+    for src in sources:
+        built = [c.source for c in build.cells(src.read_text())]
+        stored = [c.source for c in nbformat.read(ROOT / f"{src.stem}.ipynb", as_version=4).cells]
+        assert built == stored, f"{src.name}: rebuild with python notebooks/src/build.py"
+
+
+@pytest.mark.parametrize("name", NOTEBOOKS)
+def test_notebook_runs(name):
+    from nbclient import NotebookClient
+
+    nb = nbformat.read(ROOT / name, as_version=4)
+    NotebookClient(nb, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(ROOT)}}).execute()
