@@ -191,7 +191,7 @@ def test_gamma_search_on_thin_plates_finds_gamma():
     ds = synthesize(truth, [560.0], PLATES, goniometer=gon, brdf_incidences=(10.0, 20.0, 30.0, 45.0), btdf_incidences=(0.0,),
                     photons=DATA_PHOTONS, steps=400, seed=2, precision="float32")
     settings = FitSettings(photons=4000, photons_start=1000, steps=400, restarts=0, rtol=3e-3)
-    res = fit_dataset(ds, settings=settings, central_starts=1)
+    res = fit_dataset(ds, settings=settings, central_starts=1, gamma_grid=(1.5, 2.5, 3.5))
     gs = json.loads(res.attrs["gamma_search"])
     lo, hi = gs["interval"]
     half = (hi - lo) / 2

@@ -27,7 +27,7 @@ gon = Goniometer.from_points(np.arange(5.0, 90, 10.0), np.arange(30.0, 180, 60.0
 ds = synthesize(TRUTH, [560.0], PLATES, goniometer=gon, brdf_incidences=(10.0, 20.0, 30.0, 45.0), btdf_incidences=(0.0,),
                 photons=10_000, steps=400, seed=4, noise=Noise(rel=0.07, scale_max=0.03, seed=2))
 fit = fit_dataset(ds, gamma=1.5, settings=FitSettings(photons=4000, photons_start=1000, steps=400, restarts=0, rtol=3e-3),
-                  central_starts=1)
+                  central_starts=1, joint_shape=False)
 print({k: round(float(fit[k].values[0]), 4) for k in ("mu", "kappa", "g")})
 
 # %%
