@@ -54,27 +54,7 @@ def test_synth_bad_option_names_the_field(tmp_path, capsys):
     assert code == 2 and "wavelengths" in err
 
 
-def test_fit_json(tiny_dataset, tmp_path, capsys):
-    out_file = tmp_path / "fit.nc"
-    code, out, err = run(
-        capsys, "fit", str(tiny_dataset), "--gamma", "1.5", "--preset", "quick", "--photons", "1500",
-        "--steps", "300", "--out", str(out_file), "--json",
-    )
-    assert code == 0, err
-    doc = json.loads(out)
-    (w,) = doc["wavelengths"]
-    for key in ("wavelength_nm", "mu", "kappa", "g", "gamma", "mean_cosine", "phi", "status", "mu_sigma"):
-        assert key in w
-    assert w["gamma"] == 1.5 and w["wavelength_nm"] == 560.0
-    assert 0.05 < w["mu"] < 0.2 and doc["settings"]["fit"]["photons"] == 1500
-    assert out_file.exists()
-    # a second run resumes: nothing left to do, same numbers
-    code, out2, err2 = run(
-        capsys, "fit", str(tiny_dataset), "--gamma", "1.5", "--preset", "quick", "--photons", "1500",
-        "--steps", "300", "--out", str(out_file), "--json",
-    )
-    assert code == 0 and "resuming" in err2
-    assert json.loads(out2)["wavelengths"][0]["mu"] == w["mu"]
+# `vsjax fit --json` (design.md's keys, resumption) is tested on the README's own command in test_readme.py
 
 
 def test_fit_bad_input_exits_2(tiny_dataset, tmp_path, capsys):

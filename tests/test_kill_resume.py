@@ -1,7 +1,8 @@
-"""Reliability of the long jobs: `vsjax fit` and `vsjax demo` killed with
-SIGKILL at random moments, resumed, end with the results of an uninterrupted
-run, and no result file is ever left truncated; output locations that cannot
-take the results are refused before any work."""
+"""Reliability of the long jobs: `vsjax demo` (validation, the fit of `vsjax
+fit`, the posterior of `vsjax sample`, the report) killed with SIGKILL at
+random moments, resumed, ends with the results of an uninterrupted run, and no
+result file is ever left truncated; output locations that cannot take the
+results are refused before any work."""
 
 import glob
 import json
@@ -41,6 +42,13 @@ def _command(argv):
     return [sys.executable, "-m", "vsjax.cli", *argv]
 
 
+@pytest.fixture(autouse=True)
+def _compile_once(tmp_path, monkeypatch):
+    # a private compilation cache (vsjax._cache): each restart would otherwise
+    # spend its time compiling, and the kills would all land there
+    monkeypatch.setenv("VSJAX_CACHE_DIR", str(tmp_path / "xla"))
+
+
 def _intact(folder):
     """Every finished file in `folder` reads back whole (the stray *.tmp* ones
     are what a kill may leave; the next run overwrites them)."""
@@ -67,19 +75,23 @@ def _intact(folder):
 
 
 def _kill_and_resume(argv, folder, kills, seed):
-    """The reference run's wall time T; then `kills` runs, each killed with
-    SIGKILL after a random delay (uniform in 0.3-1.3 T / kills after the start-up),
+    """The reference run's wall time T and the start-up time t0 (Python, JAX,
+    vsjax imported: `--help`); then `kills` runs, each killed with SIGKILL at
+    t0 + U(0, 2) (T - t0) / kills, so that the kills spread over the whole job,
     every file checked after each kill; then a run to the end.  Returns the
     number of runs actually killed."""
-    t0 = time.perf_counter()
+    t = time.perf_counter()
+    subprocess.run(_command(["--help"]), check=True, capture_output=True)
+    t0 = time.perf_counter() - t
+    t = time.perf_counter()
     assert subprocess.run(_command(argv + ["--out", folder + "_ref"]), capture_output=True).returncode in DONE
-    T = time.perf_counter() - t0
+    T = time.perf_counter() - t
     rng = np.random.default_rng(seed)
     killed = 0
     for _ in range(kills):
         p = subprocess.Popen(_command(argv + ["--out", folder]), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         try:
-            p.wait(timeout=float(rng.uniform(0.3, 1.3)) * T / kills + 2.0)
+            p.wait(timeout=t0 + float(rng.uniform(0, 2)) * max(T - t0, 1.0) / kills)
         except subprocess.TimeoutExpired:
             p.send_signal(signal.SIGKILL)
             p.wait()
@@ -96,23 +108,12 @@ def _fit_values(path):
         return {k: f[k].values.copy() for k in ("mu", "kappa", "g", "phi", "done")}
 
 
-def test_fit_killed_at_random_moments_resumes_to_the_same_result(data_file, tmp_path):
-    out = str(tmp_path / "fit")
-    killed = _kill_and_resume(["fit", data_file, *FIT], out, kills=5, seed=1)
-    # a fit's --out is a file: the reference and the resumed result
-    ref, got = _fit_values(out + "_ref"), _fit_values(out)
-    assert killed >= 3
-    assert got["done"].all()
-    for k in ref:
-        np.testing.assert_array_equal(got[k], ref[k])
-
-
 def test_demo_killed_at_random_moments_resumes_to_the_same_result(data_file, tmp_path):
     argv = ["demo", "--data", data_file, *FIT, "--wavelengths", "540,560,580", "--sample-wavelengths", "560",
             "--ess", "60", "--max-steps", "600", "--walkers", "16", "--no-modes"]
     out = str(tmp_path / "demo")
-    killed = _kill_and_resume(argv, out, kills=5, seed=2)
-    assert killed >= 3
+    killed = _kill_and_resume(argv, out, kills=12, seed=2)
+    assert killed >= 10
     for k, v in _fit_values(os.path.join(out + "_ref", "fit.nc")).items():
         np.testing.assert_array_equal(_fit_values(os.path.join(out, "fit.nc"))[k], v)
     ref, got = (json.load(open(os.path.join(d, "summary.json")))["wavelengths"] for d in (out + "_ref", out))

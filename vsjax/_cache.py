@@ -7,8 +7,12 @@ Measured (bundled PMMA, rough faces, 1e3 photons): first evaluation 5.3 s
 without the cache, 1.4 s from it, the results bitwise the same (the cached
 program is the one XLA compiled).
 
-`VSJAX_CACHE_DIR` chooses the folder (default `~/.cache/vsjax/xla`; `off`
-disables it).  A `JAX_COMPILATION_CACHE_DIR` the user has set wins.
+Opt-in: set `VSJAX_CACHE_DIR` to a folder (a `JAX_COMPILATION_CACHE_DIR`
+the user has set wins).  Why not by default: with jax 0.10.2, one test process
+of 691 crashed (segmentation fault) inside XLA's serialization of a compiled
+program for the cache (`executable.serialize()`), once, not reproducible
+alone; until that is understood a crash in a long job is not a price to
+impose (the jobs resume after one, but a crash is still a crash).
 """
 
 import os
@@ -19,7 +23,7 @@ MAX_BYTES = 2 * 1024**3  # least recently used entries go beyond this
 
 
 def default_cache_dir() -> str | None:
-    path = os.environ.get("VSJAX_CACHE_DIR", os.path.join(os.path.expanduser("~"), ".cache", "vsjax", "xla"))
+    path = os.environ.get("VSJAX_CACHE_DIR", "")
     return None if path.strip().lower() in ("", "off", "none", "0") else path
 
 

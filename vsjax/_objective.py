@@ -388,7 +388,9 @@ def build_scene(
     if wl not in set(np.asarray(ds["wavelength_nm"].values, float)):
         raise ValueError(f"wavelength_nm = {wl:g} is not in the dataset")
     plates = list(ds["plate"].values) if plates is None else list(plates)
-    n = float(host_index(ds, wl)) if n is None else float(check_range("n", n, 1))
+    if n is not None:
+        check_range("n", n, 1)
+    n = float(host_index(ds, wl)) if n is None else float(n)
     incs = [float(x) for x in ds["incidence_deg"].values]
     for a in angles:
         if float(a) not in incs:

@@ -346,9 +346,11 @@ DEMO_WAVELENGTHS = "460:660:50"  # 560 nm and two either side, across the spectr
 DEMO_SAMPLED = "560"
 # what the demo's folder needs (measured: about 15 MiB for the default demo)
 DEMO_MIB = 100
-# seconds per fitted wavelength, for the Gamma search, per sampled wavelength
-# (bundled PMMA, rough faces, 2 cores; README "The demo"): the time-left estimate
-DEMO_COSTS = {"quick": (25.0, 150.0, 90.0), "standard": (90.0, 600.0, 240.0)}
+# seconds per fitted wavelength, for the Gamma search with the central
+# wavelength's fit, per sampled wavelength: the time-left estimate.  quick:
+# measured on the bundled PMMA (rough faces, 2 cores, README); standard: scaled
+# from it by the photon counts, not measured
+DEMO_COSTS = {"quick": (28.0, 400.0, 115.0), "standard": (100.0, 1500.0, 300.0)}
 
 
 class _Stages:
@@ -373,7 +375,7 @@ class _Stages:
 
 def _demo_costs(preset, n_fit, n_sampled, relief, search) -> dict:
     per_fit, per_search, per_sample = DEMO_COSTS[preset]
-    return dict(validate=2.0, relief=10.0 if relief else 0.0, fit=per_search * search + per_fit * n_fit, model=20.0,
+    return dict(validate=2.0, relief=5.0 if relief else 0.0, fit=per_search * search + per_fit * n_fit, model=35.0,
                 sample=per_sample * n_sampled, report=10.0 + 5.0 * n_sampled)
 
 
@@ -582,7 +584,8 @@ def _sample_job(args, out):
         check_output(out, "out", 50)
     except ValueError as err:
         raise UsageError(str(err)) from None
-    if _is_fit_result(source):
+    from_fit = _is_fit_result(source)
+    if from_fit:
         with xr.open_dataset(source, engine="h5netcdf") as f:
             res = f.load()
         data = args.data or res.attrs.get("data_path")
@@ -604,7 +607,7 @@ def _sample_job(args, out):
             raise UsageError(f"wavelengths = {args.wavelengths!r}: none of them was fitted")
     args.prior_bounds = prior
     rec = json.loads(res.attrs["settings"])
-    faces = (rec["front"], rec["back"]) if _is_fit_result(source) else (args.front, args.back)  # a table keeps its file
+    faces = (rec["front"], rec["back"]) if from_fit else (args.front, args.back)  # a table keeps its file
     return _sample_starts(ds, starts, settings, out, args, rec, faces)
 
 

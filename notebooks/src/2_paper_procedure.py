@@ -50,7 +50,7 @@ face = vsjax.Rough(vsjax.Beckmann(float(relief.alpha_rms)))
 
 # %%
 FULL = False
-settings = FitSettings(photons=2000, photons_start=1000, steps=3000, restarts=0, rtol=3e-3)
+settings = FitSettings(photons=1000, photons_start=500, steps=3000, restarts=0, rtol=3e-3)
 if FULL:
     res = fit_dataset(ds, gamma_grid=(1.5, 2.5, 3.5), settings=settings, wavelengths=[560.0, 570.0], front=face, back=face,
                       central_starts=1)

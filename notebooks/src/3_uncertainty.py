@@ -33,7 +33,8 @@ print({k: round(float(fit[k].values[0]), 4) for k in ("mu", "kappa", "g")})
 # %%
 import tempfile
 
-SETTINGS = dataclasses.replace(SAMPLE_PRESETS["quick"], steps=400, target_ess=150, max_steps=6000)
+SETTINGS = dataclasses.replace(SAMPLE_PRESETS["quick"], photons=2000, steps=400, points=40, validation=6, target_ess=150,
+                               max_steps=6000)
 folder = tempfile.mkdtemp(prefix="vsjax-nb-")
 doc = sample_dataset(ds, starts_from_fit(fit), SETTINGS, out=folder, gamma=1.5, check_modes=False)
 (entry,) = doc["wavelengths"]
