@@ -1,6 +1,7 @@
 """The research notebooks run from top to bottom (their cells assert their key
 numbers), and each .ipynb is built from its reviewed source in notebooks/src."""
 
+import os
 import pathlib
 
 import nbformat
@@ -24,9 +25,18 @@ def test_every_source_has_its_notebook_up_to_date():
         assert built == stored, f"{src.name}: rebuild with python notebooks/src/build.py"
 
 
+# the notebooks that run the paper's procedure and a posterior take one to two
+# minutes each on 2 cores; the suite runs them when VSJAX_SLOW=1 (the
+# 15-minute CI budget), the others always
+SLOW = {"2_paper_procedure.ipynb", "3_uncertainty.ipynb"}
+
+
 @pytest.mark.parametrize("name", NOTEBOOKS)
 def test_notebook_runs(name):
     from nbclient import NotebookClient
+
+    if name in SLOW and os.environ.get("VSJAX_SLOW") != "1":
+        pytest.skip("1-2 minutes: run with VSJAX_SLOW=1")
 
     nb = nbformat.read(ROOT / name, as_version=4)
     NotebookClient(nb, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(ROOT)}}).execute()

@@ -194,5 +194,13 @@ def test_emulator_box_walk_points_and_edges():
     assert box_edges_touched(emu, x(high_mua)) == [(3, "high")]
 
 
-# what more plates buy (compare_designs: three plates narrower than one) is
-# asserted in notebooks/3_uncertainty.ipynb, run by tests/test_notebooks.py
+def test_more_plates_pin_the_parameters_better():
+    """What the plates buy: three plates give narrower posteriors than one
+    (expected, noise-free data at the declared 7 percent)."""
+    from vsjax._design import Design, compare_designs
+
+    settings = dataclasses.replace(TINY, walkers=24, chunk=1000, max_steps=2000, target_ess=300, validation=4)
+    one, three = compare_designs(TRUTH, [Design("one", {"b": 0.3}, (10.0, 30.0)),
+                                         Design("three", PLATES, (10.0, 30.0))], settings, data_photons=10_000)
+    for k in ("mu", "kappa", "mean_cosine"):
+        assert three[k]["width90"] < one[k]["width90"], (k, one[k], three[k])

@@ -29,8 +29,9 @@ per wavelength), written to `out` after every wavelength and resumed from it.
    and a criterion other than the minimised objective, evaluated where a fit
    stopped, changes to first order with where in the flat valley it stopped,
    while the minimum of the objective changes only to second order.
-2. Sweep: the central wavelength first (several starts; distinct minima are
-   recorded), then outwards in both directions, each wavelength warm-started
+2. Sweep: the central wavelength first (several starts, the first from the
+   Gamma search's fit nearest the chosen Gamma, moved to keep its mean cosine;
+   distinct minima are recorded), then outwards in both directions, each wavelength warm-started
    from its finished neighbour.  Where the warm-started fit is much worse than
    the neighbour's (Phi more than `SUSPICIOUS` times larger) a second start from
    the default point is tried; when the two land apart, the one closer to the
@@ -399,9 +400,10 @@ def fit_dataset(
         neighbour = done[j][0] if j is not None and j in done else None
         meta = {}
         g_here = gamma
+        searched = []
         if gamma is None and (per_wavelength_gamma or gamma_search is None):
             warm = base if neighbour is None else dict(mu=neighbour.mu, kappa=neighbour.kappa, g=neighbour.g)
-            gs, _ = search_gamma(
+            gs, searched = search_gamma(
                 ds, w, lambda gm: scene_at(w, gm, shape_at(w, search=True)), warm, settings, n_w, front, back, gamma_grid,
                 progress,
                 warm=neighbour is not None,
@@ -419,7 +421,12 @@ def fit_dataset(
             starts = starts[: max(central_starts, 1)]
         else:
             starts = [dict(mu=neighbour.mu, kappa=neighbour.kappa, g=neighbour.g)]
-        fits = [fit_wavelength(scene, g_here, s, settings, warm=neighbour is not None) for s in starts]
+        warm = [neighbour is not None] * len(starts)
+        if searched:  # the search's fit nearest the chosen Gamma, at its mean cosine, replaces the first cold start
+            near = min(searched, key=lambda f: abs(f.gamma - g_here))
+            g_near = float(ghg_g_for_mean_cosine(jnp.asarray(near.mean_cosine), jnp.asarray(g_here)))
+            starts[0], warm[0] = dict(mu=near.mu, kappa=near.kappa, g=g_near), True
+        fits = [fit_wavelength(scene, g_here, s, settings, warm=w_) for s, w_ in zip(starts, warm)]
         if neighbour is not None and fits[0].phi > SUSPICIOUS * max(neighbour.phi, 1e-12):
             fits.append(fit_wavelength(scene, g_here, base, settings))
         fit, meta["choice"] = _choose(fits, neighbour)

@@ -411,12 +411,14 @@ def _demo(args) -> int:
     except ValueError as err:
         raise UsageError(str(err)) from None
     settings = _sample_settings(args)  # bad options fail before any work
-    ds = _load(data)
-    wl_all = [float(w) for w in ds["wavelength_nm"].values]
+    ds = _load(data, args.n)
     if args.full:
-        args.wavelengths = ",".join(f"{w:g}" for w in wl_all)
+        args.wavelengths = ",".join(f"{float(w):g}" for w in ds["wavelength_nm"].values)
     fit_wl = _wavelength_list(args.wavelengths, "wavelengths")
-    sampled = fit_wl if args.full else _wavelength_list(args.sample_wavelengths, "sample-wavelengths") if args.sample_wavelengths else []
+    if args.full:
+        sampled = fit_wl
+    else:
+        sampled = _wavelength_list(args.sample_wavelengths, "sample-wavelengths") if args.sample_wavelengths else []
     missing = [w for w in sampled if w not in fit_wl]
     if missing:
         raise UsageError(f"sample-wavelengths = {args.sample_wavelengths!r}: {missing} nm are not among the fitted {args.wavelengths}")
@@ -448,13 +450,12 @@ def _demo(args) -> int:
     stages.finish()
     centre = min(fit_wl, key=lambda w: abs(w - 560.0))
     stages.start("model", f"the fitted BRDF/BTDF at {centre:g} nm against the measured ones")
-    model = _model_distributions(res, ds, centre, front, back, photons=4 * _fit_settings(args).photons)
-    figures = []
-    for plate in (str(p) for p in ds["plate"].values):
-        for q in ("BRDF", "BTDF"):
-            name = f"fit_{q.lower()}_{plate}_{centre:g}nm.png"
+    panels = {f"fit_{q.lower()}_{plate}_{centre:g}nm.png": (plate, q) for plate in map(str, ds["plate"].values) for q in ("BRDF", "BTDF")}
+    figures = list(panels)
+    if not all(os.path.exists(os.path.join(out, f)) for f in figures):  # else drawn before, from this same fit
+        model = _model_distributions(res, ds, centre, front, back, photons=4 * _fit_settings(args).photons)
+        for name, (plate, q) in panels.items():
             save_figure(plot_fit_distributions(ds, model, plate, centre, q, log=True), os.path.join(out, name), 110)
-            figures.append(name)
     stages.finish()
     doc = _fit_json(res)
     if sampled:
