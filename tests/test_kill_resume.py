@@ -42,8 +42,8 @@ def _command(argv):
     return [sys.executable, "-m", "vsjax.cli", *argv]
 
 
-@pytest.fixture(autouse=True)
-def _compile_once(tmp_path, monkeypatch):
+@pytest.fixture
+def compile_once(tmp_path, monkeypatch):
     # a private compilation cache (vsjax._cache): each restart would otherwise
     # spend its time compiling, and the kills would all land there
     monkeypatch.setenv("VSJAX_CACHE_DIR", str(tmp_path / "xla"))
@@ -108,7 +108,7 @@ def _fit_values(path):
         return {k: f[k].values.copy() for k in ("mu", "kappa", "g", "phi", "done")}
 
 
-def test_demo_killed_at_random_moments_resumes_to_the_same_result(data_file, tmp_path):
+def test_demo_killed_at_random_moments_resumes_to_the_same_result(data_file, tmp_path, compile_once):
     argv = ["demo", "--data", data_file, *FIT, "--wavelengths", "540,560,580", "--sample-wavelengths", "560",
             "--ess", "60", "--max-steps", "600", "--walkers", "16", "--no-modes"]
     out = str(tmp_path / "demo")
