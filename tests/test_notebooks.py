@@ -3,6 +3,8 @@ numbers), and each .ipynb is built from its reviewed source in notebooks/src."""
 
 import os
 import pathlib
+import subprocess
+import sys
 
 import nbformat
 import pytest
@@ -33,10 +35,12 @@ SLOW = {"2_paper_procedure.ipynb", "3_uncertainty.ipynb"}
 
 @pytest.mark.parametrize("name", NOTEBOOKS)
 def test_notebook_runs(name):
-    from nbclient import NotebookClient
-
     if name in SLOW and os.environ.get("VSJAX_SLOW") != "1":
         pytest.skip("1-2 minutes: run with VSJAX_SLOW=1")
 
-    nb = nbformat.read(ROOT / name, as_version=4)
-    NotebookClient(nb, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(ROOT)}}).execute()
+    # in a process of its own: the kernel client (zmq, tornado, threads) stays out of this
+    # test process, whose XLA compilations crashed three times in CI runs where it was in
+    run = ("import sys, nbformat; from nbclient import NotebookClient; nb = nbformat.read(sys.argv[1], as_version=4); "
+           "NotebookClient(nb, timeout=600, kernel_name='python3', resources={'metadata': {'path': sys.argv[2]}}).execute()")
+    done = subprocess.run([sys.executable, "-c", run, str(ROOT / name), str(ROOT)], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-4000:]
