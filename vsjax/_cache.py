@@ -8,14 +8,13 @@ without the cache, 1.4 s from it, the results bitwise the same (the cached
 program is the one XLA compiled).
 
 Opt-in: set `VSJAX_CACHE_DIR` to a folder (a `JAX_COMPILATION_CACHE_DIR`
-the user has set wins).  Why not by default: with jax 0.10.2, in three runs
-of the test suite where the cache was on inside a long-lived test process,
-that process crashed once per run (a segmentation fault in XLA's
-serialization of a program for the cache, then twice an abort inside XLA's
-compilation), each time compiling rough-face walks after many other
-programs; never reproduced alone, never in the short `vsjax` processes of
-the kill-and-resume test.  Until that is understood a crash in a long job is
-not a price to impose (the jobs resume after one, but a crash is a crash).
+the user has set wins).  Why not by default: with jax 0.10.2, a long-lived
+test process crashed in each of the last four suite runs while compiling
+rough-face walks (once a segmentation fault in XLA's serialization of a
+program for this cache; in the last run the cache was on in no test
+process, so the cache may not be the cause); never reproduced alone, never
+in the short `vsjax` processes of the kill-and-resume test.  Until that is
+understood, a cache that might add to it stays opt-in.
 """
 
 import os

@@ -20,8 +20,8 @@ def replace_atomically(path: str, write, suffix: str = ".tmp") -> None:
 
 
 def save_figure(fig, path: str, dpi: int = 110) -> None:
-    root, ext = os.path.splitext(path)
-    replace_atomically(path, lambda tmp: fig.savefig(tmp, dpi=dpi, format=ext.lstrip(".") or "png"))
+    fmt = os.path.splitext(path)[1].lstrip(".") or "png"  # the temporary name hides the extension
+    replace_atomically(path, lambda tmp: fig.savefig(tmp, dpi=dpi, format=fmt))
 
 
 def write_text(path: str, text: str) -> None:
