@@ -48,3 +48,47 @@ def enable_compile_cache(path: str | None = None) -> str | None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_COMPILE_S)
     jax.config.update("jax_compilation_cache_max_size", MAX_BYTES)
     return path
+
+
+# Each compiled program keeps its machine code in memory maps of its own (about
+# a thousand for a rough-face walk on the CPU), and Linux refuses more than
+# vm.max_map_count (65530 by default) per process: past it XLA's next compile
+# dies with a segmentation fault or an abort, no message.  A long-lived process
+# that compiles many scenes (a notebook, the test suite) gets there after ~60
+# rough-face scenes; dropping JAX's caches frees the maps (measured: 1655 maps
+# after one rough walk, 782 after clearing).
+MAP_SHARE = 0.6  # of the limit, leaving room for the programs of one scene
+
+
+def _map_count() -> tuple[int, int]:
+    """(memory maps of this process, the kernel's limit); (0, 0) off Linux."""
+    try:
+        with open("/proc/self/maps", "rb") as f:
+            count = f.read().count(b"\n")
+        with open("/proc/sys/vm/max_map_count") as f:
+            return count, int(f.read())
+    except (OSError, ValueError):
+        return 0, 0
+
+
+def make_room_for_programs(share: float = MAP_SHARE, warn: bool = True) -> bool:
+    """Drop JAX's compiled programs when this process's memory maps pass `share`
+    of the kernel's limit (they recompile on their next call); True if it did.
+    Called before a new scene compiles; cheap (one read of /proc/self/maps)."""
+    count, limit = _map_count()
+    if not limit or count < share * limit:
+        return False
+    import gc
+    import warnings
+
+    import jax
+
+    jax.clear_caches()
+    gc.collect()
+    if warn:
+        warnings.warn(
+            f"this process held {count} memory maps of compiled programs (the kernel allows {limit}); "
+            f"vsjax dropped JAX's compiled programs (now {_map_count()[0]} maps), so the next calls recompile",
+            RuntimeWarning, stacklevel=3,
+        )
+    return True

@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array, lax
 
+from ._cache import make_room_for_programs
 from ._interface import Smooth
 from ._phase import AbstractPhase, GeneralizedHG, HenyeyGreenstein
 from ._slab import check_count, check_range
@@ -262,6 +263,7 @@ def forward_batch(
             raise ValueError(f"case {i}: {err}") from None
         full.append(c)
     col = {k: np.asarray([c[k] for c in full], dtype=float) for k in CASE_FIELDS}
+    make_room_for_programs()
     config = _walk_config(max(counts), steps, lanes, grid, col["incidence"], precision, front, back)
     dtype = config.dtype
     tau = jnp.asarray(col["thickness"] / col["mu"], dtype)

@@ -377,7 +377,10 @@ def build_scene(
     data have values; `weights` per angle, default the paper's w(45) = 1/2).
     `shape_plate`: that plate's normal-incidence BTDF shape joins the fit
     (`Shape`), each ring with weight `shape_weight`."""
+    from ._cache import make_room_for_programs
     from ._dataset import host_index
+
+    make_room_for_programs()
 
     check_count("photons", photons)
     check_count("steps", steps)
