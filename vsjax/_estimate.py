@@ -24,6 +24,7 @@ import numpy as np
 from jax import Array, lax
 
 from ._cache import make_room_for_programs
+from ._devices import check_devices
 from ._interface import Smooth
 from ._phase import AbstractPhase, GeneralizedHG, HenyeyGreenstein
 from ._slab import check_count, check_range
@@ -163,11 +164,11 @@ def check_forward_args(thickness, n, mu, kappa, g, gamma, incidence, photons, st
     check_count("steps", steps)
 
 
-def _walk_config(photons, steps, lanes, grid, incidence, precision, front, back) -> Walk:
+def _walk_config(photons, steps, lanes, grid, incidence, precision, front, back, devices=1) -> Walk:
     return Walk(
         n_photons=photons, n_steps=steps, lanes=lanes, grid=grid,
         track_azimuth=grid is not None and bool(np.any(np.asarray(incidence) > 0)),
-        precision=precision, front=front, back=back,
+        precision=precision, front=front, back=back, devices=int(devices),
     )
 
 
@@ -189,6 +190,7 @@ def forward(
     front=Smooth(),
     back=Smooth(),
     stream: int | None = None,
+    devices: int = 1,
 ) -> Estimate:
     """One forward model of a plate.
 
@@ -198,7 +200,8 @@ def forward(
     `incidence` polar angle of the beam in air (degrees), `photons`, `steps` (cap
     per photon), `seed`, `precision`, `grid` (exit bins for BRDF/BTDF, or None),
     `stream` (None: the seed's key; an integer: `fold_in(key, stream)`, as
-    `forward_batch`'s `streams`).
+    `forward_batch`'s `streams`), `devices` (JAX devices sharing the photons;
+    the same counts as on one, angular tallies equal to rounding).
 
     **Returns:** an `Estimate`.
     """
@@ -206,7 +209,7 @@ def forward(
     case = dict(thickness=thickness, n=n, mu=mu, kappa=kappa, g=g, gamma=gamma, incidence=incidence)
     return forward_batch(
         [case], photons=photons, steps=steps, seed=seed, precision=precision, grid=grid, lanes=lanes,
-        front=front, back=back, streams=None if stream is None else [stream],
+        front=front, back=back, streams=None if stream is None else [stream], devices=devices,
     )[0]
 
 
@@ -225,6 +228,7 @@ def forward_batch(
     front=Smooth(),
     back=Smooth(),
     streams: list[int] | None = None,
+    devices: int = 1,
 ) -> list[Estimate]:
     """Many forward models in one compiled call, with common random numbers.
 
@@ -264,7 +268,8 @@ def forward_batch(
         full.append(c)
     col = {k: np.asarray([c[k] for c in full], dtype=float) for k in CASE_FIELDS}
     make_room_for_programs()
-    config = _walk_config(max(counts), steps, lanes, grid, col["incidence"], precision, front, back)
+    check_devices(devices)
+    config = _walk_config(max(counts), steps, lanes, grid, col["incidence"], precision, front, back, devices)
     dtype = config.dtype
     tau = jnp.asarray(col["thickness"] / col["mu"], dtype)
     nu_in = jnp.asarray(np.cos(np.radians(col["incidence"])), dtype)

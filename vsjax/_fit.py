@@ -45,6 +45,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
+from ._devices import check_devices
 from ._objective import SHAPE_PHOTONS, Scene, joint_chi2, joint_residuals, model_values, phi, profile_kappa, residuals, scene_tally
 from ._phase import ghg_mean_cosine
 from ._slab import check_count, check_range
@@ -77,9 +78,11 @@ class FitSettings:
     method: str = "gauss-newton"
     precision: str = "float32"
     seed: int = 0
+    devices: int = 1  # JAX devices sharing each walk's photons (the same counts as one)
 
     def __post_init__(self):
         check_count("photons", self.photons)
+        check_devices(self.devices)
         check_count("photons_start", self.photons_start)
         check_count("steps", self.steps)
         check_count("max_steps", self.max_steps)

@@ -54,6 +54,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array, lax
 
+from ._devices import check_devices
 from ._estimate import estimate, integrals
 from ._instrument import Goniometer
 from ._interface import AbstractFace, Smooth
@@ -372,11 +373,13 @@ def build_scene(
     back: AbstractFace = Smooth(),
     shape_plate: str | None = None,
     shape_weight: float = 1.0,
+    devices: int = 1,
 ) -> Scene:
     """The Scene of one wavelength of dataset `ds` (plates x `angles` where the
     data have values; `weights` per angle, default the paper's w(45) = 1/2).
     `shape_plate`: that plate's normal-incidence BTDF shape joins the fit
-    (`Shape`), each ring with weight `shape_weight`."""
+    (`Shape`), each ring with weight `shape_weight`.  `devices`: the walks'
+    photons shared out across that many JAX devices (`_devices.py`)."""
     from ._cache import make_room_for_programs
     from ._dataset import host_index
 
@@ -384,6 +387,7 @@ def build_scene(
 
     check_count("photons", photons)
     check_count("steps", steps)
+    check_devices(devices)
     if source not in ("auto", "sphere", "goniometer"):
         raise ValueError(f"source = {source!r} must be 'auto', 'sphere' or 'goniometer'")
     weights = PAPER_WEIGHTS if weights is None else {float(k): float(v) for k, v in weights.items()}
@@ -448,7 +452,7 @@ def build_scene(
     config = Walk(
         n_photons=int(photons), n_steps=int(steps), lanes=int(lanes), grid=grid,
         track_azimuth=grid is not None and any(a > 0 for _, a in labels),
-        precision=precision, front=front, back=back,
+        precision=precision, front=front, back=back, devices=int(devices),
     )
     f64 = lambda x: jnp.asarray(np.asarray(x, float))
     shape = None
@@ -460,7 +464,7 @@ def build_scene(
         A, delta, f_E, rel_rings = normal_btdf_rings(ds, shape_plate, wl, gon)
         shape = Shape(
             config=Walk(n_photons=SHAPE_PHOTONS * int(photons), n_steps=int(steps), lanes=int(lanes), grid=gon.grid(), track_azimuth=False,
-                        precision=precision, front=front, back=back),
+                        precision=precision, front=front, back=back, devices=int(devices)),
             thickness=f64(float(ds["thickness_mm"].sel(plate=shape_plate))), ring_weights=f64(A), delta=f64(delta),
             f_E=f64(f_E), rel=f64(rel_rings), weight=float(shape_weight), plate=str(shape_plate),
         )

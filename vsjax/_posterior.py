@@ -68,6 +68,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array, lax
 
+from ._devices import check_devices
 from ._files import replace_atomically
 from ._fit import G_MAX
 from ._objective import Scene, model_values, scene_tally
@@ -159,8 +160,10 @@ class SampleSettings:
     scale_max: float = 0.03  # the paper's per-distribution scale factor, up to 1.03
     precision: str = "float32"
     seed: int = 0
+    devices: int = 1  # JAX devices sharing each walk's photons
 
     def __post_init__(self):
+        check_devices(self.devices)
         for k in ("photons", "steps", "points", "degree", "kappa_degree", "validation", "chunk", "max_steps", "target_ess"):
             check_count(k, getattr(self, k))
         check_count("walkers", self.walkers, 8)

@@ -125,7 +125,7 @@ def sample_dataset(ds, starts: dict, settings: SampleSettings, *, out: str, gamm
         pr = Prior(**bounds)
         scene = build_scene(ds, wl, gamma_fixed_hg=gamma == 1.5, angles=angles, plates=plates, source=source, n=n,
                             photons=settings.photons, steps=settings.steps, seed=settings.seed, precision=settings.precision,
-                            front=front, back=back)
+                            front=front, back=back, devices=settings.devices)
         tag = _tag(wl)
         stage = (lambda st, i, k: on_stage(wl, st, i, k)) if on_stage else None
         say = (lambda m: progress(f"{wl:g} nm: {m}")) if progress else None

@@ -382,7 +382,7 @@ def fit_dataset(
         return build_scene(
             ds, w, gamma_fixed_hg=(g_value == 1.5), angles=angles, weights=weights, plates=plates, source=source, n=n,
             photons=settings.photons, steps=settings.steps, seed=settings.seed, precision=settings.precision,
-            front=front, back=back, shape_plate=shape_plate,
+            front=front, back=back, shape_plate=shape_plate, devices=settings.devices,
         )
 
     def shape_at(w, search=False):  # the thinnest plate's BTDF shape joins the fits where it was measured

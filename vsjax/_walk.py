@@ -70,6 +70,7 @@ import jax.numpy as jnp
 from jax import Array, lax
 
 from . import _rng
+from ._devices import check_devices, walk_on_devices
 from ._interface import AbstractFace, Rough, Smooth, cos_snell, facet_scatter, fresnel_r
 from ._fastmath import cos_2pi, sin_2pi
 from ._phase import AbstractPhase
@@ -129,6 +130,7 @@ class Walk(eqx.Module):
     generator: str = "hash"
     front: AbstractFace = Smooth()
     back: AbstractFace = Smooth()
+    devices: int = 1
 
     def __check_init__(self):
         for name in ("n_photons", "n_steps", "lanes", "block"):
@@ -137,6 +139,7 @@ class Walk(eqx.Module):
                 raise ValueError(f"{name} = {v!r} must be an integer >= 1")
         if self.precision not in ("float32", "float64"):
             raise ValueError(f"precision = {self.precision!r} must be 'float32' or 'float64'")
+        check_devices(self.devices)
         if self.generator not in ("hash", "threefry"):
             raise ValueError(f"generator = {self.generator!r} must be 'hash' or 'threefry'")
         for name, face in (("front", self.front), ("back", self.back)):
@@ -162,6 +165,8 @@ Walk.__init__.__doc__ = """**Arguments:**
 - `precision`: "float32" or "float64" arithmetic in the walk.
 - `generator`: "hash" (fast counter hash, `_rng.py`) or "threefry" (JAX's
   generator, slower; for cross-checks of the streams).
+- `devices`: the photons are shared out across the first `devices` JAX devices
+  (`_devices.py`); the counts are the same as on one.
 """
 
 
@@ -256,7 +261,7 @@ class _Lanes(eqx.Module):
 
 def walk(
     config: Walk, tau: Array, n: Array, nu_in: Array, phase: AbstractPhase, key: Array, kappa: Array,
-    photons: Array | None = None, measured: Array | None = None,
+    photons: Array | None = None, measured: Array | None = None, first: Array | int = 0,
 ) -> WalkTally:
     """Follow the photons; see the module docstring. Jit with eqx.filter_jit.
 
@@ -268,7 +273,12 @@ def walk(
     the exit bins an instrument sees; the exits into them are counted again by
     interaction count (rows `MEASURED_FRONT`, `MEASURED_BACK` of the counts), so
     what the instrument would integrate is known for every kappa from one walk.
+
+    ``first`` (traced): the photons are ``first, ..., first + photons - 1``, so
+    several walks (devices, `_devices.py`) share out one photon range exactly.
     """
+    if config.devices > 1:
+        return walk_on_devices(config, tau, n, nu_in, phase, key, kappa, photons, measured, first)
     dtype = config.dtype
     tau, n, nu_in, kappa = (jnp.asarray(x, dtype) for x in (tau, n, nu_in, kappa))
     phase = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), phase)
@@ -282,6 +292,8 @@ def walk(
 
     K = config.n_steps
     N = jnp.asarray(config.n_photons if photons is None else photons, jnp.int32)
+    first = jnp.asarray(first, jnp.int32)
+    end = first + N  # one past the last photon index
     smooth = isinstance(config.front, Smooth) and isinstance(config.back, Smooth)
     beam = ballistic(tau, n, nu_in)
     sin_t = jnp.sqrt(jnp.maximum(1 - beam.nu_t * beam.nu_t, 0))
@@ -525,9 +537,9 @@ def walk(
         idle = ~lanes.active
         rank = jnp.cumsum(idle, dtype=jnp.int32) - 1
         photon = next_photon + rank
-        take = idle & (photon < N)
+        take = idle & (photon < end)
         lanes = start(lanes, take, jnp.where(take, photon, 0))
-        next_photon = jnp.minimum(next_photon + jnp.sum(idle, dtype=jnp.int32), N)
+        next_photon = jnp.minimum(next_photon + jnp.sum(idle, dtype=jnp.int32), end)
         lanes = lax.fori_loop(0, config.block, lambda _, s: step(s), lanes)
         lanes, tallies = record(lanes, tallies)
         return lanes, next_photon, tallies
@@ -554,10 +566,10 @@ def walk(
     rows = 4 if measured is None else 6
     tallies = (jnp.zeros((rows, K + 2), jnp.int32), ang, ang_sq, jnp.zeros((), dtype))
     lanes = new_lanes(widths[0])
-    next_photon = jnp.zeros((), jnp.int32)
+    next_photon = first
     for i, size in enumerate(widths[:-1]):
         narrower = widths[i + 1]
-        cond = lambda c, narrower=narrower: (c[1] < N) | (jnp.sum(c[0].active, dtype=jnp.int32) > narrower)
+        cond = lambda c, narrower=narrower: (c[1] < end) | (jnp.sum(c[0].active, dtype=jnp.int32) > narrower)
         lanes, next_photon, tallies = lax.while_loop(cond, block, (lanes, next_photon, tallies))
         if narrower:
             # gather the (at most `narrower`) active lanes into a narrower array

@@ -33,7 +33,11 @@ _FORWARD_FIELDS = {
     "steps": (int, None, "most steps per photon (default: from the preset)"),
     "seed": (int, 0, "random seed (common random numbers)"),
     "precision": (str, "float64", "float32 or float64"),
+    "devices": (int, 1, "JAX devices sharing the photons (the same counts as on one)"),
 }
+
+
+_DEVICES_HELP = "JAX devices sharing each walk's photons (default 1; the same counts as on one)"
 
 
 class UsageError(Exception):
@@ -94,6 +98,7 @@ def _run_forward(case: dict, preset: str) -> dict:
         est = forward(
             case["thickness"], case["n"], case["mu"], case["kappa"], case["g"], case["gamma"], case["incidence"],
             photons=photons, steps=steps, seed=case["seed"], precision=case["precision"], front=front, back=back,
+            devices=case["devices"],
         )
     except ValueError as err:
         raise UsageError(str(err)) from None
@@ -246,7 +251,8 @@ def _fit_settings(args):
     from ._fit import FIT_PRESETS
 
     s = FIT_PRESETS[args.preset]
-    changes = {k: getattr(args, k) for k in ("photons", "steps", "seed", "method", "precision") if getattr(args, k, None) is not None}
+    changes = {k: getattr(args, k) for k in ("photons", "steps", "seed", "method", "precision", "devices")
+               if getattr(args, k, None) is not None}
     try:
         return dataclasses.replace(s, **changes)
     except ValueError as err:
@@ -556,7 +562,8 @@ def _sample_settings(args):
     from ._posterior import SAMPLE_PRESETS
 
     s = SAMPLE_PRESETS[args.preset]
-    changes = {"seed": args.seed, "target_ess": args.ess, "max_steps": args.max_steps, "walkers": args.walkers}
+    changes = {"seed": args.seed, "target_ess": args.ess, "max_steps": args.max_steps, "walkers": args.walkers,
+               "devices": getattr(args, "devices", None)}
     try:
         return dataclasses.replace(s, **{k: v for k, v in changes.items() if v is not None})
     except ValueError as err:
@@ -707,6 +714,7 @@ def _add_fit_options(p, preset_default: str, wavelengths=None, gamma_grid="1.5,2
     p.add_argument("--steps", type=int, help="most steps per photon")
     p.add_argument("--seed", type=int, help="random seed (common random numbers)")
     p.add_argument("--precision", choices=("float32", "float64"))
+    p.add_argument("--devices", type=int, help=_DEVICES_HELP)
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
 
 
@@ -795,6 +803,7 @@ def build_parser() -> argparse.ArgumentParser:
     smp.add_argument("--max-steps", type=int, help="most steps per walker")
     smp.add_argument("--walkers", type=int, help="emcee walkers (>= 8)")
     smp.add_argument("--seed", type=int, help="random seed (walks and sampler)")
+    smp.add_argument("--devices", type=int, help=_DEVICES_HELP)
     smp.add_argument("--no-modes", action="store_true", help="skip the second, dispersed ensemble of the multimodality check")
     smp.add_argument("--resume-unconverged", action="store_true", help="continue the chains that did not converge")
     smp.add_argument("--json", action="store_true", help="print one JSON object on stdout")

@@ -1,0 +1,72 @@
+"""Photons shared out across JAX devices (`_devices.py`): the same counts as
+one device, bitwise; angular tallies equal to rounding; a clear error for a
+device count JAX does not have."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+import vsjax
+from vsjax._fit import FitSettings
+
+# run with two forced host devices: XLA reads the flag once, when JAX starts
+_TWO_DEVICES = r"""
+import json, sys
+import jax
+jax.config.update("jax_enable_x64", True)
+import numpy as np
+import vsjax
+from vsjax._dataset import read_dataset
+from vsjax._fit import evaluate
+from vsjax._objective import build_scene
+
+assert len(jax.devices()) == 2, jax.devices()
+out = {}
+# odd photon count: the two shares differ by one; oblique incidence: azimuth
+# and angular tallies
+kw = dict(thickness=1.55, n=1.495, mu=0.155, kappa=0.01, g=0.75, incidence=45.0, photons=1201, steps=300,
+          grid=vsjax.AngularGrid())
+one, two = (vsjax.forward(**kw, devices=d) for d in (1, 2))
+out["forward_equal"] = {k: float(getattr(one, k)) == float(getattr(two, k))
+                        for k in ("R", "T", "A", "residual", "R_stderr", "T_stderr", "steps_per_photon")}
+scale = float(np.max(np.asarray(one.brdf)))
+out["brdf_rel_diff"] = float(np.max(np.abs(np.asarray(one.brdf) - np.asarray(two.brdf)))) / scale
+# the fit's path: every configuration of a scene in one compiled call, with the
+# instrument's masks (goniometer integrals)
+ds = read_dataset(sys.argv[1])
+scenes = [build_scene(ds, 560.0, photons=800, steps=300, source="goniometer", devices=d, precision="float64",
+                      plates=[str(ds["plate"].values[0])])
+          for d in (1, 2)]
+a, b = (evaluate(s, 0.155, None, 0.75, 1.5, 800) for s in scenes)
+out["scene_R_equal"] = bool(np.array_equal(a[1], b[1])) and bool(np.array_equal(a[2], b[2]))
+out["scene_kappa_equal"] = a[0] == b[0]
+try:
+    vsjax.forward(1.0, 1.5, 0.1, 0.0, 0.5, photons=100, steps=10, devices=3)
+    out["three"] = "accepted"
+except ValueError as err:
+    out["three"] = str(err)
+print(json.dumps(out))
+"""
+
+
+def test_two_devices_give_the_counts_of_one():
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2", "JAX_PLATFORMS": "cpu"}
+    data = os.path.join(os.path.dirname(vsjax.__file__), "data", "pmma_virtual.nc")
+    done = subprocess.run([sys.executable, "-c", _TWO_DEVICES, data], capture_output=True, text=True, env=env, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    out = json.loads(done.stdout.strip().splitlines()[-1])
+    assert all(out["forward_equal"].values()), out["forward_equal"]
+    assert out["brdf_rel_diff"] < 1e-12  # float64 sums in another order
+    assert out["scene_R_equal"] and out["scene_kappa_equal"]
+    assert out["three"].startswith("devices = 3 must be an integer within [1, 2]"), out["three"]
+
+
+@pytest.mark.parametrize("bad", [0, 2, 1.5, True])
+def test_a_device_count_this_machine_lacks_is_refused(bad):
+    with pytest.raises(ValueError, match=r"^devices = .* must be an integer within \[1, 1\]"):
+        vsjax.forward(1.0, 1.5, 0.1, 0.0, 0.5, photons=100, steps=10, devices=bad)
+    with pytest.raises(ValueError, match=r"^devices = "):
+        FitSettings(devices=bad)

@@ -1,0 +1,66 @@
+"""Photons shared out across JAX devices (`Walk(devices=D)`).
+
+Why it is exact: photon i's random numbers depend only on (key, i)
+(`_rng.py`), and a walk's tallies are integer counts by ending and number of
+interactions.  D devices that each follow a contiguous share of the photon
+indices and add their counts reproduce the one-device walk bit for bit; the
+angular sums and the step total (floats, added in another order) agree to
+rounding.  The same code runs on forced host devices (tests), several GPUs, or
+the devices of several hosts after `jax.distributed.initialize()`.
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+from jax.sharding import Mesh, PartitionSpec
+
+AXIS = "photons"
+
+
+def check_devices(count) -> None:
+    """A clear error unless `count` is an integer within [1, the JAX devices here]
+    (1 is checked without starting JAX's backend: presets are made at import)."""
+    whole = isinstance(count, (int, np.integer)) and not isinstance(count, bool)
+    if whole and count == 1:
+        return
+    available = jax.devices()
+    if not whole or not 1 <= count <= len(available):
+        raise ValueError(
+            f"devices = {count!r} must be an integer within [1, {len(available)}] (the {available[0].platform} "
+            f"devices JAX sees here; on a CPU, XLA_FLAGS=--xla_force_host_platform_device_count=N "
+            f"set before JAX starts makes N)"
+        )
+
+
+def device_mesh(count: int) -> Mesh:
+    """The first `count` JAX devices as a one-axis mesh over photons."""
+    check_devices(count)
+    return Mesh(np.array(jax.devices()[:count]), (AXIS,))
+
+
+def walk_on_devices(config, tau, n, nu_in, phase, key, kappa, photons=None, measured=None, first=0):
+    """`walk` with its photons shared out across `config.devices` devices."""
+    from ._walk import WalkTally, walk
+
+    D = config.devices
+    mesh = device_mesh(D)
+    total = jnp.asarray(config.n_photons if photons is None else photons, jnp.int32)
+    chunk = (total + D - 1) // D
+    # each device compiles for its share; the lanes a photon runs in do not change its walk
+    local = dataclasses.replace(config, devices=1, n_photons=-(-config.n_photons // D))
+
+    def share(index):
+        start = index[0] * chunk
+        count = jnp.clip(total - start, 0, chunk)
+        t = walk(local, tau, n, nu_in, phase, key, kappa, count, measured, first + start)
+        add = lambda x: None if x is None else lax.psum(x, AXIS)
+        return WalkTally(add(t.counts), add(t.angular), add(t.angular_sq), add(t.photons),
+                         t.weight, t.R_specular, t.T_direct, add(t.steps))
+
+    # check_vma off: the walk's loop carries start replicated and become per-device
+    # (the photons); the psums make every output the same on all devices
+    run = jax.shard_map(share, mesh=mesh, in_specs=PartitionSpec(AXIS), out_specs=PartitionSpec(), check_vma=False)
+    return run(jnp.arange(D, dtype=jnp.int32))
