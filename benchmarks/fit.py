@@ -84,6 +84,7 @@ def print_row(r):
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--out", default=os.path.join(HERE, "results", "fit.json"))
     args = parser.parse_args()
     print("| case | method | wall s | evaluations | mu error % (MC sigma) | kappa error % | g error % | status |")
     print("|---|---|---|---|---|---|---|---|")
@@ -92,10 +93,10 @@ def main():
         rows += bundled()
     meta = dict(vsjax_version=vsjax.__version__, jax_version=jax.__version__, machine=platform.processor() or platform.machine(),
                 cores=os.cpu_count(), date=time.strftime("%Y-%m-%d"))
-    os.makedirs(os.path.join(HERE, "results"), exist_ok=True)
-    with open(os.path.join(HERE, "results", "fit.json"), "w") as f:
-        json.dump(dict(meta=meta, rows=rows), f, indent=1)
-    print("wrote benchmarks/results/fit.json", file=sys.stderr)
+    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+    with open(args.out, "w") as f:
+        json.dump(dict(meta=meta, rows=rows, devices=[str(d) for d in jax.devices()]), f, indent=1)
+    print(f"wrote {args.out}", file=sys.stderr)
 
 
 if __name__ == "__main__":

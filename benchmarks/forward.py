@@ -5,6 +5,8 @@ writes benchmarks/results/forward.json.
     python benchmarks/forward.py            # full (about 5 minutes on 2 cores)
     python benchmarks/forward.py --quick    # reduced grid (about 1 minute)
     python benchmarks/forward.py --variants # only the scene-variant table
+    XLA_FLAGS=--xla_force_host_platform_device_count=2 python benchmarks/forward.py --devices
+                                            # photons shared out across devices
 
 Timings are wall-clock on this machine after compilation (the best of two
 runs); compile time is the first call minus a run.  Peak memory is the process's
@@ -186,6 +188,22 @@ def scene_variants(photons=200_000):
     return rows
 
 
+def device_scaling(photons=1_000_000):
+    """The PMMA plate with its photons shared out across 1..D JAX devices (on a
+    CPU: XLA_FLAGS=--xla_force_host_platform_device_count=D)."""
+    plate = dict(thickness=1.55, n=1.495, mu=0.155, kappa=0.001, g=0.75, photons=photons, steps=4000, precision="float32")
+    rows = []
+    for d in range(1, len(jax.devices()) + 1):
+        vsjax.forward(**plate, devices=d, seed=1)  # compile
+        t0 = time.perf_counter()
+        e = vsjax.forward(**plate, devices=d)
+        jax.block_until_ready(e.R)
+        dt = time.perf_counter() - t0
+        rows.append(dict(devices=d, run_s=dt, photons_per_s=photons / dt, R=float(e.R)))
+        print(f"{d} devices ({jax.devices()[0].platform}): {dt:.3f} s, {photons / dt:.3g} photons/s, R = {float(e.R):.7f}")
+    return rows
+
+
 def smoothness(photons=50_000):
     """RMS second difference over 21 nearby parameter values, in standard errors."""
     base = dict(thickness=1.55, n=1.495, mu=0.155, kappa=0.001, g=0.75)
@@ -207,8 +225,18 @@ def main():
     parser.add_argument("--out", default=None, help="JSON file (default: benchmarks/results/forward.json, "
                         "or scene_variants.json with --variants)")
     parser.add_argument("--variants", action="store_true", help="only the scene-variant table")
+    parser.add_argument("--devices", action="store_true", help="only the device-scaling table (results/devices.json)")
     args = parser.parse_args()
     results = os.path.join(os.path.dirname(__file__), "results")
+    if args.devices:
+        out = args.out or os.path.join(results, "devices.json")
+        rows = device_scaling()
+        with open(out, "w") as f:
+            json.dump(dict(benchmark="devices", vsjax_version=vsjax.__version__, jax_version=jax.__version__,
+                           cpu_model=_cpu_model(), devices=[str(d) for d in jax.devices()],
+                           xla_flags=os.environ.get("XLA_FLAGS", ""), date=time.strftime("%Y-%m-%d"), rows=rows), f, indent=1)
+        print(f"wrote {out}")
+        return
     if args.variants:
         print("== scene variants (float32, PMMA plate at 30 deg): a scene pays only for what it uses")
         out = args.out or os.path.join(results, "scene_variants.json")

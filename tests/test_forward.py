@@ -324,3 +324,32 @@ def test_many_kappas_from_one_walk():
         np.testing.assert_allclose(float(many["R"][i]), float(one.R), rtol=1e-12)
         np.testing.assert_allclose(float(many["T"][i]), float(one.T), rtol=1e-12)
     assert np.all(np.diff(np.asarray(many["R"])) < 0)  # more absorption, less reflection
+
+
+def test_a_scene_traces_only_the_physics_it_needs(monkeypatch):
+    """Smooth faces, Henyey-Greenstein, integrals only: the rough faces' code
+    (facet scattering, visible normals), the generalized phase function's
+    sampling and the angular tallies are never traced; each is traced as soon
+    as a scene asks for it (so the guard can fail)."""
+    from vsjax import _walk
+    from vsjax._phase import GeneralizedHG
+
+    def forbidden(name):
+        def f(*a, **k):
+            raise AssertionError(f"{name} traced")
+        return f
+
+    pieces = {
+        "rough": (_walk, "facet_scatter", dict(front=vsjax.Rough(vsjax.GGX(0.2)))),
+        "ghg": (GeneralizedHG, "sample", dict(gamma=2.4)),
+        "angular": (_walk, "exit_bins", dict(grid=vsjax.AngularGrid())),
+    }
+    for owner, name, _ in pieces.values():
+        monkeypatch.setattr(owner, name, forbidden(name))
+    # photon and step counts of no other test: a fresh trace, not a cached one
+    plate = dict(thickness=1.0, n=1.495, mu=0.1, kappa=0.01, g=0.5, photons=61, steps=19)
+    e = vsjax.forward(**plate)
+    assert e.brdf is None and np.isfinite(float(e.R))
+    for key, (owner, name, extra) in pieces.items():
+        with pytest.raises(AssertionError, match=f"{name} traced"):
+            vsjax.forward(**{**plate, **extra, "photons": 65 + len(key)})

@@ -8,13 +8,10 @@ without the cache, 1.4 s from it, the results bitwise the same (the cached
 program is the one XLA compiled).
 
 Opt-in: set `VSJAX_CACHE_DIR` to a folder (a `JAX_COMPILATION_CACHE_DIR`
-the user has set wins).  Why not by default: with jax 0.10.2, a long-lived
-test process crashed in each of the last four suite runs while compiling
-rough-face walks (once a segmentation fault in XLA's serialization of a
-program for this cache; in the last run the cache was on in no test
-process, so the cache may not be the cause); never reproduced alone, never
-in the short `vsjax` processes of the kill-and-resume test.  Until that is
-understood, a cache that might add to it stays opt-in.
+the user has set wins).  The crashes that once made it suspect (test workers
+dying while compiling rough-face walks) came from the memory-map limit below,
+not from the cache; it stays opt-in because a shared cache folder is a
+machine-wide choice.
 """
 
 import os

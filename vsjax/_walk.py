@@ -239,6 +239,20 @@ def _scatter(phase: AbstractPhase, ux, uy, uz, u_cos, u_azimuth, track_azimuth: 
     return ux_n * norm, uy_n * norm, uz_n * norm
 
 
+def exit_bins(exit_cos, ux, uy, theta_edges, phi_edges, track_azimuth: bool):
+    """(theta bin, phi bin, inside the grid) of exits with cosine `exit_cos` in
+    air and azimuth from (ux, uy) (phi folded into [0, 180] degrees)."""
+    n_theta, n_phi = theta_edges.shape[0] - 1, phi_edges.shape[0] - 1
+    theta = jnp.degrees(jnp.arccos(jnp.clip(exit_cos, 0, 1)))
+    it = jnp.clip(jnp.searchsorted(theta_edges, theta, side="right") - 1, 0, n_theta - 1)
+    phi = jnp.arctan2(jnp.abs(uy), ux) if track_azimuth else jnp.zeros_like(theta)
+    ip = jnp.clip(jnp.searchsorted(phi_edges, phi, side="right") - 1, 0, n_phi - 1)
+    inside = (theta >= theta_edges[0]) & (theta <= theta_edges[-1])
+    if track_azimuth:
+        inside &= (phi >= phi_edges[0]) & (phi <= phi_edges[-1])
+    return it, ip, inside
+
+
 class _Lanes(eqx.Module):
     photon: Array  # int32 photon index
     seed: Array  # uint32 photon seed
@@ -515,13 +529,7 @@ def walk(
             # (smooth walk: the last direction inside is kept); the general walk
             # keeps the direction in air
             exit_cos = cos_snell(jnp.abs(lanes.uz), n, one) if smooth else jnp.abs(lanes.uz)
-            theta = jnp.degrees(jnp.arccos(jnp.clip(exit_cos, 0, 1)))
-            it = jnp.clip(jnp.searchsorted(theta_edges, theta, side="right") - 1, 0, n_theta - 1)
-            phi = jnp.arctan2(jnp.abs(lanes.uy), lanes.ux) if config.track_azimuth else jnp.zeros_like(theta)
-            ip = jnp.clip(jnp.searchsorted(phi_edges, phi, side="right") - 1, 0, n_phi - 1)
-            inside_grid = (theta >= theta_edges[0]) & (theta <= theta_edges[-1])
-            if config.track_azimuth:
-                inside_grid &= (phi >= phi_edges[0]) & (phi <= phi_edges[-1])
+            it, ip, inside_grid = exit_bins(exit_cos, lanes.ux, lanes.uy, theta_edges, phi_edges, config.track_azimuth)
             w = jnp.where(left & inside_grid, jnp.power(q, lanes.m.astype(dtype)), 0)
             face = jnp.where(lanes.code == BACK, 1, 0)
             ang = ang.at[face, it, ip].add(w)

@@ -245,18 +245,52 @@ def _synth(args) -> int:
     return 0
 
 
-def _fit_settings(args):
+def _fit_settings(args, ds=None):
+    """The preset with the options given; `auto` is resolved on `ds` once (and
+    stands for `standard` until a dataset is there, to check the options)."""
     import dataclasses
 
     from ._fit import FIT_PRESETS
 
-    s = FIT_PRESETS[args.preset]
+    s = FIT_PRESETS.get(args.preset, FIT_PRESETS["standard"])
+    if args.preset == "auto":
+        if getattr(args, "auto_settings", None) is None and ds is not None:
+            args.auto_settings = _resolve_auto(ds, args)
+        s = getattr(args, "auto_settings", None) or s
     changes = {k: getattr(args, k) for k in ("photons", "steps", "seed", "method", "precision", "devices")
                if getattr(args, k, None) is not None}
     try:
         return dataclasses.replace(s, **changes)
     except ValueError as err:
         raise UsageError(str(err)) from None
+
+
+def _resolve_auto(ds, args):
+    """`--preset auto`: pilot walks at the wavelength nearest 560 nm size the
+    photons and the step cap (`_fit.auto_settings`)."""
+    import dataclasses
+
+    from ._fit import FIT_PRESETS, auto_settings
+    from ._objective import build_scene
+
+    wl = np.asarray(_wavelength_list(args.wavelengths, "wavelengths") if args.wavelengths else ds["wavelength_nm"].values, float)
+    w = float(wl[np.argmin(np.abs(wl - 560.0))])
+    gamma = args.gamma if args.gamma is not None else float(np.median(_gamma_grid(args)))
+    base = FIT_PRESETS["standard"]
+    base = dataclasses.replace(base, **{k: getattr(args, k) for k in ("seed", "precision", "devices") if getattr(args, k, None) is not None})
+    front, back = _surface(args.front, "front"), _surface(args.back, "back")
+
+    def make_scene(photons, steps):
+        return build_scene(ds, w, gamma_fixed_hg=gamma == 1.5, source=args.source, n=args.n, front=front, back=back,
+                           photons=photons, steps=steps, seed=base.seed, precision=base.precision, devices=base.devices)
+
+    try:
+        settings, report = auto_settings(make_scene, gamma, base=base)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    print(f"auto preset at {w:g} nm: {settings.photons} photons, step cap {settings.steps} (the model's standard error "
+          f"{report['fraction']:g} of the data's uncertainty; residual {report['residual_max']:.1e})", file=sys.stderr)
+    return settings
 
 
 def _fit_json(res) -> dict:
@@ -297,7 +331,7 @@ def _run_fit(ds, args, out, data_path=None):
     try:
         res = fit_dataset(
             ds, gamma=args.gamma, gamma_grid=_gamma_grid(args) if args.gamma is None else GAMMA_GRID,
-            per_wavelength_gamma=args.per_wavelength_gamma, settings=_fit_settings(args), wavelengths=wl,
+            per_wavelength_gamma=args.per_wavelength_gamma, settings=_fit_settings(args, ds), wavelengths=wl,
             source=args.source, n=args.n, front=_surface(args.front, "front"), back=_surface(args.back, "back"),
             joint_shape=_JOINT[args.joint_shape], out=out, progress=log,
             attrs=None if data_path is None else {"data_path": data_path},
@@ -708,7 +742,8 @@ def _add_fit_options(p, preset_default: str, wavelengths=None, gamma_grid="1.5,2
                    help="fit the thinnest plate's normal-incidence BTDF shape with the integrals (auto: in the Gamma search, elsewhere if h/mu <= 6)")
     p.add_argument("--front", default=face, help="front face of every plate: smooth, beckmann:A, ggx:A, table:FILE")
     p.add_argument("--back", default=face, help="back face of every plate")
-    p.add_argument("--preset", choices=sorted(presets or FIT_PRESETS), default=preset_default, help="speed/accuracy (see README)")
+    p.add_argument("--preset", choices=sorted(presets or [*FIT_PRESETS, "auto"]), default=preset_default,
+                   help="speed/accuracy (see README); auto: photons and steps from pilot walks on the data")
     p.add_argument("--method", choices=METHODS, help="profile (kappa profiled, 2-D Nelder-Mead) or nelder-mead (the paper's 3-D)")
     p.add_argument("--photons", type=int, help="photons per configuration at the end of a search")
     p.add_argument("--steps", type=int, help="most steps per photon")

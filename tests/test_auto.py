@@ -1,0 +1,55 @@
+"""The `auto` preset (`_fit.auto_settings`): the model's standard error meets
+its stated fraction of the data's uncertainty, measured over seeds, and the
+step cap leaves no visible truncation."""
+
+import math
+import os
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import vsjax
+from vsjax._fit import _pilot, auto_settings
+from vsjax._objective import build_scene
+
+DATA = os.path.join(os.path.dirname(vsjax.__file__), "data", "example_plates.csv")
+START = dict(mu=0.1, kappa=0.01, g=0.7)
+
+
+@pytest.fixture(scope="module")
+def ds():
+    return vsjax.read_dataset(DATA, n=1.495)
+
+
+def test_auto_photons_meet_the_target_over_seeds(ds):
+    fraction = 0.5  # a coarse target keeps the test small; the rule is the same at 0.1
+    make = lambda photons, steps, seed=0: build_scene(ds, 550.0, photons=photons, steps=steps, seed=seed, precision="float64")
+    settings, report = auto_settings(make, 1.5, START, fraction=fraction)
+    assert report["residual_max"] < 0.1 * report["target_stderr_min"]
+    u = np.asarray(report["relative_uncertainty"])
+    seeds = 16
+    values = []
+    for seed in range(1, seeds + 1):  # other seeds than the pilot's
+        scene = make(settings.photons, settings.steps, seed)
+        R, T, *_ = _pilot(scene, *(jnp.asarray(START[k]) for k in ("mu", "kappa", "g")), jnp.asarray(1.5),
+                          jnp.asarray(settings.photons, jnp.int32))
+        values.append(np.concatenate([np.asarray(R), np.asarray(T)]))
+    values = np.array(values)
+    target = fraction * u * values.mean(0)
+    # pooled (spread / target)^2 over the configurations: at most 1 if every
+    # value meets its target; R and T of a configuration are correlated, so
+    # count C (not 2C) independent spreads of seeds - 1 degrees of freedom
+    pooled = float(np.mean((values.std(0, ddof=1) / target) ** 2))
+    dof = (values.shape[1] // 2) * (seeds - 1)
+    assert pooled < 1 + 4 * math.sqrt(2 / dof), (pooled, settings.photons)
+    # and not wildly more photons than needed (the 10 percent margin, the worst configuration)
+    assert pooled > 0.2, (pooled, settings.photons)
+
+
+def test_auto_doubles_the_step_cap_until_the_residual_is_negligible(ds):
+    thick = lambda photons, steps: build_scene(ds, 550.0, photons=photons, steps=steps, precision="float64")
+    # a tight target (0.01 of 2 percent) leaves less room for the residual
+    settings, report = auto_settings(thick, 1.5, dict(mu=0.02, kappa=0.0, g=0.9), fraction=0.01)
+    assert settings.steps > 500 and report["residual_max"] < 0.1 * report["target_stderr_min"]
+    assert settings.photons > 100_000  # (1 / 2e-4)^2 per unit per-photon spread
