@@ -20,9 +20,12 @@ benchmarks/results/tradeoff.json and tradeoff.png.
    data (4e5 photons, another seed); per preset the median and worst relative
    error of mu, kappa, g and the mean cosine, and the wall time per wavelength;
    the posterior's 90 percent width per sampling preset; a Pareto plot.
+5. The auto preset on the bundled dataset: the photons and step cap it picks,
+   and the model's spread over seeds against its target.
 """
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -30,15 +33,18 @@ import platform
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 import vsjax
-from vsjax._fit import FIT_PRESETS, fit_wavelength
+from vsjax._fit import AUTO_FRACTION, FIT_PRESETS, _pilot, auto_settings, fit_wavelength
 from vsjax._objective import build_scene
 from vsjax._phase import ghg_mean_cosine
 from vsjax._posterior import SAMPLE_PRESETS, Prior
 from vsjax._sampling import sample_wavelength
 from vsjax._synth import PAPER_PLATES, synthesize
+from vsjax.data import default_dataset_path
+from vsjax.data.make_default import RELIEF_ALPHA
 
 jax.config.update("jax_enable_x64", True)  # float64 available for section 3
 
@@ -52,6 +58,7 @@ SETS = [  # virtual samples (as benchmarks/roundtrip.py)
     dict(mu=0.10, kappa=1e-2, g=0.75, gamma=1.5),
 ]
 KEYS = ("mu", "kappa", "g", "mean_cosine")
+DERIVED = ("mu_a", "l_tr")
 
 
 def plate_cases(incidence=0.0):
@@ -145,6 +152,10 @@ def preset_fits(sets, presets, data_photons):
             wall = time.perf_counter() - t0
             err = {k: getattr(fit, k) / truth[k] - 1 for k in KEYS[:3]}
             err["mean_cosine"] = fit.mean_cosine / mc_true - 1
+            # what thick plates pin: the absorption coefficient kappa/mu and the
+            # transport mean free path mu/(1 - <cos>)
+            err["mu_a"] = (fit.kappa / fit.mu) / (truth["kappa"] / truth["mu"]) - 1
+            err["l_tr"] = (fit.mu / (1 - fit.mean_cosine)) / (truth["mu"] / (1 - mc_true)) - 1
             rows.append(dict(set=i, truth=truth, preset=name, wall_s=wall, status=fit.status, errors=err,
                              sigma_mc={k: fit.uncertainty[f"{k}_mc"] / (truth[k] if k != "mean_cosine" else mc_true) for k in KEYS}))
             print(f"set {i} {name:9} {wall:6.0f} s  " + "  ".join(f"{k} {100 * v:+6.2f}%" for k, v in err.items()))
@@ -153,14 +164,53 @@ def preset_fits(sets, presets, data_photons):
         r = [x for x in rows if x["preset"] == name]
         summary[name] = dict(
             wall_s_median=float(np.median([x["wall_s"] for x in r])),
-            **{f"{k}_median_abs": float(np.median([abs(x["errors"][k]) for x in r])) for k in KEYS},
-            **{f"{k}_worst_abs": float(np.max([abs(x["errors"][k]) for x in r])) for k in KEYS},
+            **{f"{k}_median_abs": float(np.median([abs(x["errors"][k]) for x in r])) for k in KEYS + DERIVED},
+            **{f"{k}_worst_abs": float(np.max([abs(x["errors"][k]) for x in r])) for k in KEYS + DERIVED},
         )
-    print(f"{'preset':9} {'s/wl':>6} " + " ".join(f"{k + ' med/worst %':>22}" for k in KEYS))
+    print(f"{'preset':9} {'s/wl':>6} " + " ".join(f"{k + ' med/worst %':>22}" for k in KEYS + DERIVED))
     for name, s in summary.items():
         print(f"{name:9} {s['wall_s_median']:6.0f} " + " ".join(
-            f"{100 * s[k + '_median_abs']:10.2f} /{100 * s[k + '_worst_abs']:9.2f}" for k in KEYS))
+            f"{100 * s[k + '_median_abs']:10.2f} /{100 * s[k + '_worst_abs']:9.2f}" for k in KEYS + DERIVED))
     return dict(rows=rows, summary=summary, data_photons=data_photons)
+
+
+def auto_on_bundled(seeds, fit):
+    """The auto preset on the bundled PMMA at 560 nm (rough faces as generated,
+    Gamma 2.4): the resolved photons and step cap, then the spread of every
+    modelled R and T over `seeds` other seeds at those photons, against the
+    target (AUTO_FRACTION of the data's uncertainty); with `fit`, the fit's
+    wall time at the resolved settings."""
+    ds = vsjax.read_dataset(default_dataset_path())
+    face = vsjax.Rough(vsjax.Beckmann(RELIEF_ALPHA))
+    gamma, wl = 2.4, 560.0
+    start = {k: float(ds[f"true_{k}"].sel(wavelength_nm=wl)) for k in ("mu", "kappa", "g")}
+    make = lambda photons, steps, seed=0: build_scene(ds, wl, photons=photons, steps=steps, seed=seed, front=face, back=face)
+    t0 = time.perf_counter()
+    settings, report = auto_settings(make, gamma, start)
+    t_resolve = time.perf_counter() - t0
+    args = tuple(jnp.asarray(start[k]) for k in ("mu", "kappa", "g")) + (jnp.asarray(gamma, float),
+                                                                       jnp.asarray(settings.photons, jnp.int32))
+    values = []
+    for seed in range(1, seeds + 1):
+        R, T, *_ = _pilot(make(settings.photons, settings.steps, seed), *args)
+        values.append(np.concatenate([np.asarray(R, float), np.asarray(T, float)]))
+    values = np.array(values)
+    u = np.asarray(report["relative_uncertainty"])
+    ratio = values.std(0, ddof=1) / (AUTO_FRACTION * u * values.mean(0))
+    out = dict(settings=dataclasses.asdict(settings), resolve_s=t_resolve, seeds=seeds, pilot=report,
+               spread_over_target=ratio.tolist(), pooled=float(np.mean(ratio**2)),
+               pooled_limit=float(1 + 2 * math.sqrt(2 / ((values.shape[1] // 2) * (seeds - 1)))))
+    print(f"auto at 560 nm: {settings.photons} photons, step cap {settings.steps} (resolved in {t_resolve:.0f} s); "
+          f"spread/target over {seeds} seeds: max {ratio.max():.2f}, pooled rms {math.sqrt(out['pooled']):.2f} "
+          f"(1 = the target; 2-sigma limit of the pooled mean square {out['pooled_limit']:.2f})")
+    if fit:
+        scene = make(settings.photons, settings.steps)
+        t0 = time.perf_counter()
+        f = fit_wavelength(scene, gamma, start, settings)
+        out["fit"] = dict(wall_s=time.perf_counter() - t0, status=f.status, mu=f.mu, kappa=f.kappa, g=f.g,
+                          truth=start)
+        print(f"auto fit at 560 nm: {out['fit']['wall_s']:.0f} s, {f.status}")
+    return out
 
 
 def posterior_widths(truth, presets, data_photons):
@@ -183,6 +233,9 @@ def posterior_widths(truth, presets, data_photons):
         print(f"posterior {name:9} {wall:6.0f} s  {post.status[:40]:40} 90% widths " +
               "  ".join(f"{k} {100 * v:.1f}%" for k, v in widths.items()))
     return out
+
+
+PARETO = (("mu", "o"), ("g", "^"), ("mean_cosine", "s"), ("mu_a", "v"), ("l_tr", "D"))
 
 
 def figure(doc, path):
@@ -215,11 +268,11 @@ def figure(doc, path):
           title=f"float32 against float64 (float64 {doc['precision']['float64_over_float32']:.2f}x slower)")
     a = ax[1, 1]
     for name, s in doc["presets"]["summary"].items():
-        for k, m in (("mu", "o"), ("g", "^"), ("mean_cosine", "s")):
-            a.loglog(s["wall_s_median"], 100 * max(s[f"{k}_median_abs"], 1e-4), m, color=f"C{list(KEYS).index(k)}")
+        for i, (k, m) in enumerate(PARETO):
+            a.loglog(s["wall_s_median"], 100 * max(s[f"{k}_median_abs"], 1e-4), m, color=f"C{i}")
         a.annotate(name, (s["wall_s_median"], 100 * max(s["mean_cosine_median_abs"], 1e-4)), fontsize=8)
-    for k, m in (("mu", "o"), ("g", "^"), ("mean_cosine", "s")):
-        a.plot([], [], m, color=f"C{list(KEYS).index(k)}", label=k)
+    for i, (k, m) in enumerate(PARETO):
+        a.plot([], [], m, color=f"C{i}", label=k)
     a.set(xlabel="wall time per wavelength, s", ylabel="median |error|, %", title="presets: error against time")
     a.legend(fontsize=8)
     fig.tight_layout()
@@ -249,9 +302,11 @@ def main(argv=None):
                                       20_000 if q else 100_000)
     print("== 4. presets: point fits of virtual samples (Gamma fixed at the truth)")
     doc["presets"] = preset_fits(SETS[:3] if q else SETS, ("quick", "standard") if q else ("quick", "standard", "precise"),
-                                 400_000)
+                                 200_000 if q else 400_000)
+    print("== 5. the auto preset on the bundled PMMA (560 nm)")
+    doc["auto"] = auto_on_bundled(8 if q else 16, fit=not q)
     print("== posterior width per sampling preset (set 0)")
-    doc["posterior"] = posterior_widths(SETS[0], ("quick",) if q else ("quick", "standard"), 400_000)
+    doc["posterior"] = posterior_widths(SETS[0], ("quick",) if q else ("quick", "standard"), 200_000 if q else 400_000)
     doc["wall_s"] = time.perf_counter() - t_start
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     with open(args.out, "w") as f:

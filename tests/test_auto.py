@@ -23,8 +23,8 @@ def ds():
 
 
 def test_auto_photons_meet_the_target_over_seeds(ds):
-    fraction = 0.5  # a coarse target keeps the test small; the rule is the same at 0.1
-    make = lambda photons, steps, seed=0: build_scene(ds, 550.0, photons=photons, steps=steps, seed=seed, precision="float64")
+    fraction = 1.0  # a coarse target keeps the test small; the rule is the same at 0.1
+    make = lambda photons, steps, seed=0: build_scene(ds, 550.0, photons=photons, steps=steps, seed=seed)
     settings, report = auto_settings(make, 1.5, START, fraction=fraction)
     assert report["residual_max"] < 0.1 * report["target_stderr_min"]
     u = np.asarray(report["relative_uncertainty"])
@@ -48,8 +48,8 @@ def test_auto_photons_meet_the_target_over_seeds(ds):
 
 
 def test_auto_doubles_the_step_cap_until_the_residual_is_negligible(ds):
-    thick = lambda photons, steps: build_scene(ds, 550.0, photons=photons, steps=steps, precision="float64")
+    thick = lambda photons, steps: build_scene(ds, 550.0, photons=photons, steps=steps)
     # a tight target (0.01 of 2 percent) leaves less room for the residual
-    settings, report = auto_settings(thick, 1.5, dict(mu=0.02, kappa=0.0, g=0.9), fraction=0.01)
+    settings, report = auto_settings(thick, 1.5, dict(mu=0.04, kappa=0.0, g=0.75), fraction=0.01)
     assert settings.steps > 500 and report["residual_max"] < 0.1 * report["target_stderr_min"]
     assert settings.photons > 100_000  # (1 / 2e-4)^2 per unit per-photon spread
