@@ -260,6 +260,8 @@ def figure(doc, path):
     for key in ("R", "T"):
         a.semilogx([x["step_cap"] for x in b], [x[f"{key}_bias_in_se"] for x in b], "o-", label=key)
     a.axhline(0, color="k", lw=0.5)
+    a.set_xticks([x["step_cap"] for x in b], [str(x["step_cap"]) for x in b])
+    a.minorticks_off()
     a.set(xlabel="step cap", ylabel="bias / standard error", title=f"truncation, h = {doc['bias_vs_steps']['thickness']:g} mm")
     a.legend()
     a = ax[1, 0]
@@ -283,7 +285,14 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="reduced grid (under 10 minutes on 2 cores)")
     ap.add_argument("--out", default=os.path.join(HERE, "results", "tradeoff.json"))
+    ap.add_argument("--figure-only", action="store_true", help="redraw the PNG from an existing JSON")
     args = ap.parse_args(argv)
+    png = os.path.splitext(args.out)[0] + ".png"
+    if args.figure_only:
+        with open(args.out) as f:
+            figure(json.load(f), png)
+        print(f"wrote {png}")
+        return
     t_start = time.perf_counter()
     q = args.quick
     doc = dict(benchmark="tradeoff", vsjax_version=vsjax.__version__, jax_version=jax.__version__, quick=q,
@@ -311,7 +320,6 @@ def main(argv=None):
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     with open(args.out, "w") as f:
         json.dump(doc, f, indent=1, default=float)
-    png = os.path.splitext(args.out)[0] + ".png"
     figure(doc, png)
     print(f"wrote {args.out} and {png} in {doc['wall_s']:.0f} s")
 

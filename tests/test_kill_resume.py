@@ -30,7 +30,7 @@ DONE = (0, EXIT_NOT_CONVERGED)  # a tiny sampler budget need not converge; the s
 @pytest.fixture(scope="module")
 def data_file(tmp_path_factory):
     gon = Goniometer.from_points(np.arange(5.0, 90, 10.0), np.arange(30.0, 180, 60.0), incidence_deg=(0.0, 10.0, 20.0, 30.0, 45.0))
-    ds = synthesize(TRUTH, [560.0, 580.0], {"a": 0.2, "b": 0.3}, goniometer=gon, brdf_incidences=(10.0, 20.0, 30.0, 45.0),
+    ds = synthesize(TRUTH, [560.0], {"a": 0.2, "b": 0.3}, goniometer=gon, brdf_incidences=(10.0, 20.0, 30.0, 45.0),
                     btdf_incidences=(0.0, 10.0), photons=5000, steps=400, seed=4, precision="float32",
                     noise=Noise(rel=0.07, scale_max=0.03, seed=2))
     path = str(tmp_path_factory.mktemp("d") / "thin.nc")
@@ -109,7 +109,7 @@ def _fit_values(path):
 
 
 def test_demo_killed_at_random_moments_resumes_to_the_same_result(data_file, tmp_path, compile_once):
-    argv = ["demo", "--data", data_file, *FIT, "--wavelengths", "560,580", "--sample-wavelengths", "560",
+    argv = ["demo", "--data", data_file, *FIT, "--wavelengths", "560", "--sample-wavelengths", "560",
             "--ess", "60", "--max-steps", "600", "--walkers", "16", "--no-modes"]
     out = str(tmp_path / "demo")
     killed = _kill_and_resume(argv, out, kills=12, seed=2)

@@ -24,7 +24,6 @@ import numpy as np
 from jax import Array, lax
 
 from ._cache import make_room_for_programs
-from ._devices import check_devices
 from ._interface import Smooth
 from ._phase import AbstractPhase, GeneralizedHG, HenyeyGreenstein
 from ._slab import check_count, check_range
@@ -168,7 +167,7 @@ def _walk_config(photons, steps, lanes, grid, incidence, precision, front, back,
     return Walk(
         n_photons=photons, n_steps=steps, lanes=lanes, grid=grid,
         track_azimuth=grid is not None and bool(np.any(np.asarray(incidence) > 0)),
-        precision=precision, front=front, back=back, devices=int(devices),
+        precision=precision, front=front, back=back, devices=devices,
     )
 
 
@@ -268,7 +267,6 @@ def forward_batch(
         full.append(c)
     col = {k: np.asarray([c[k] for c in full], dtype=float) for k in CASE_FIELDS}
     make_room_for_programs()
-    check_devices(devices)
     config = _walk_config(max(counts), steps, lanes, grid, col["incidence"], precision, front, back, devices)
     dtype = config.dtype
     tau = jnp.asarray(col["thickness"] / col["mu"], dtype)

@@ -147,7 +147,9 @@ def auto_settings(make_scene, gamma: float, start: dict | None = None, fraction:
     per_photon = np.concatenate([Rs, Ts]) * math.sqrt(pilot)
     need = int(np.max((per_photon / target) ** 2))
     photons = max(AUTO_MIN_PHOTONS, int(math.ceil(1.1 * need / 1000) * 1000))  # 10 % margin on the pilot's estimate
-    settings = dataclasses.replace(base, photons=photons, photons_start=min(base.photons_start, photons), steps=steps)
+    # the first stage at an eighth of the photons, as the fixed presets
+    settings = dataclasses.replace(base, photons=photons, photons_start=min(photons, max(base.photons_start, photons // 8)),
+                                   steps=steps)
     report = dict(fraction=fraction, pilot_photons=pilot, start=start, gamma=float(gamma), photons=photons, steps=steps,
                   residual_max=float(residual.max()), target_stderr_min=float(target.min()),
                   labels=[f"{p} {a:g}" for p, a in scene.labels], relative_uncertainty=u.tolist(),

@@ -54,7 +54,6 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array, lax
 
-from ._devices import check_devices
 from ._estimate import estimate, integrals
 from ._instrument import Goniometer
 from ._interface import AbstractFace, Smooth
@@ -387,7 +386,6 @@ def build_scene(
 
     check_count("photons", photons)
     check_count("steps", steps)
-    check_devices(devices)
     if source not in ("auto", "sphere", "goniometer"):
         raise ValueError(f"source = {source!r} must be 'auto', 'sphere' or 'goniometer'")
     weights = PAPER_WEIGHTS if weights is None else {float(k): float(v) for k, v in weights.items()}
@@ -452,7 +450,7 @@ def build_scene(
     config = Walk(
         n_photons=int(photons), n_steps=int(steps), lanes=int(lanes), grid=grid,
         track_azimuth=grid is not None and any(a > 0 for _, a in labels),
-        precision=precision, front=front, back=back, devices=int(devices),
+        precision=precision, front=front, back=back, devices=devices,
     )
     f64 = lambda x: jnp.asarray(np.asarray(x, float))
     shape = None
@@ -464,7 +462,7 @@ def build_scene(
         A, delta, f_E, rel_rings = normal_btdf_rings(ds, shape_plate, wl, gon)
         shape = Shape(
             config=Walk(n_photons=SHAPE_PHOTONS * int(photons), n_steps=int(steps), lanes=int(lanes), grid=gon.grid(), track_azimuth=False,
-                        precision=precision, front=front, back=back, devices=int(devices)),
+                        precision=precision, front=front, back=back, devices=devices),
             thickness=f64(float(ds["thickness_mm"].sel(plate=shape_plate))), ring_weights=f64(A), delta=f64(delta),
             f_E=f64(f_E), rel=f64(rel_rings), weight=float(shape_weight), plate=str(shape_plate),
         )
