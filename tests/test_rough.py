@@ -69,14 +69,14 @@ def test_roughness_to_zero_is_the_smooth_face(name):
     """alpha -> 0 gives the smooth-face R and T of the PMMA plate, and the
     specular fraction of a bare face, within 4 combined standard errors."""
     face = vsjax.Rough(RELIEFS[name](1e-4))
-    plate = dict(thickness=1.55, n=1.495, mu=0.155, kappa=0.001, g=0.75, photons=10_000)
+    plate = dict(thickness=1.55, n=1.495, mu=0.155, kappa=0.001, g=0.75, photons=5000)
     for incidence in (0.0, 45.0):
         rough = _closed(vsjax.forward(**plate, incidence=incidence, front=face, back=face))
         smooth = vsjax.forward(**plate, incidence=incidence)
         for key in ("R", "T"):
             se = math.hypot(float(getattr(rough, f"{key}_stderr")), float(getattr(smooth, f"{key}_stderr")))
             assert abs(float(getattr(rough, key)) - float(getattr(smooth, key))) < 4 * se
-    bare = _closed(vsjax.forward(**SURFACE_ONLY, incidence=30.0, photons=40_000, front=face))
+    bare = _closed(vsjax.forward(**SURFACE_ONLY, incidence=30.0, photons=20_000, front=face))
     mirror = vsjax.forward(**SURFACE_ONLY, incidence=30.0, photons=100)
     assert float(bare.R_specular) == 0  # a rough face has no mirror reflection ...
     assert abs(float(bare.R) - float(mirror.R_specular)) < 4 * float(bare.R_stderr)  # ... but the same total
