@@ -10,15 +10,9 @@ jax.config.update("jax_numpy_dtype_promotion", "strict")
 from vsjax._cache import make_room_for_programs  # noqa: E402 (after the configuration)
 
 
-_module = [None]
-
-
 @pytest.fixture(autouse=True)
-def _room_for_programs(request):
+def _room_for_programs():
     """A test worker compiles hundreds of programs; drop them before the
-    process nears the kernel's memory-map limit (past it XLA crashes), at the
-    start of a test module (the tests of one module share their programs)."""
-    if request.module is not _module[0]:
-        _module[0] = request.module
-        make_room_for_programs(share=0.4, warn=False)
+    process nears the kernel's memory-map limit (past it XLA crashes)."""
     yield
+    make_room_for_programs(share=0.4, warn=False)

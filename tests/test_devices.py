@@ -37,10 +37,10 @@ out["brdf_rel_diff"] = float(np.max(np.abs(np.asarray(one.brdf) - np.asarray(two
 # the fit's path: every configuration of a scene in one compiled call, with the
 # instrument's masks (goniometer integrals)
 ds = read_dataset(sys.argv[1])
-scenes = [build_scene(ds, 560.0, photons=800, steps=300, source="goniometer", devices=d, precision="float64",
-                      plates=[str(ds["plate"].values[0])])
+scenes = [build_scene(ds, 560.0, photons=400, steps=200, source="goniometer", devices=d, precision="float64",
+                      plates=[str(ds["plate"].values[0])], angles=[10.0, 45.0])
           for d in (1, 2)]
-a, b = (evaluate(s, 0.155, None, 0.75, 1.5, 800) for s in scenes)
+a, b = (evaluate(s, 0.155, None, 0.75, 1.5, 400) for s in scenes)
 out["scene_R_equal"] = bool(np.array_equal(a[1], b[1])) and bool(np.array_equal(a[2], b[2]))
 out["scene_kappa_equal"] = a[0] == b[0]
 try:

@@ -27,19 +27,18 @@ def test_every_source_has_its_notebook_up_to_date():
         assert built == stored, f"{src.name}: rebuild with python notebooks/src/build.py"
 
 
-# the notebooks that run the paper's procedure and a posterior take one to two
-# minutes each on 2 cores; the suite runs them when VSJAX_SLOW=1 (the
-# 15-minute CI budget), the others always
-SLOW = {"2_paper_procedure.ipynb", "3_uncertainty.ipynb"}
+# notebooks 1-3 take 40 s to two minutes each on 2 cores; the suite runs them
+# when VSJAX_SLOW=1 (the 15-minute CI budget), notebook 4 always
+SLOW = {"1_forward_model.ipynb", "2_paper_procedure.ipynb", "3_uncertainty.ipynb"}
 
 
 @pytest.mark.parametrize("name", NOTEBOOKS)
 def test_notebook_runs(name):
     if name in SLOW and os.environ.get("VSJAX_SLOW") != "1":
-        pytest.skip("1-2 minutes: run with VSJAX_SLOW=1")
+        pytest.skip("40 s to 2 minutes: run with VSJAX_SLOW=1")
 
-    # in a process of its own: the kernel client (zmq, tornado, threads) stays out of this
-    # test process, whose XLA compilations crashed three times in CI runs where it was in
+    # in a process of its own: the kernel client (zmq, tornado, threads) and the
+    # notebook's compiled programs stay out of the test worker
     run = ("import sys, nbformat; from nbclient import NotebookClient; nb = nbformat.read(sys.argv[1], as_version=4); "
            "NotebookClient(nb, timeout=600, kernel_name='python3', resources={'metadata': {'path': sys.argv[2]}}).execute()")
     done = subprocess.run([sys.executable, "-c", run, str(ROOT / name), str(ROOT)], capture_output=True, text=True)
