@@ -9,6 +9,7 @@ so that the posterior's width is set by the declared noise alone.
 
 import dataclasses
 import json
+import os
 
 import jax.numpy as jnp
 import numpy as np
@@ -194,6 +195,7 @@ def test_emulator_box_walk_points_and_edges():
     assert box_edges_touched(emu, x(high_mua)) == [(3, "high")]
 
 
+@pytest.mark.skipif(os.environ.get("VSJAX_SLOW") != "1", reason="about a minute: run with VSJAX_SLOW=1 (the CI budget)")
 def test_more_plates_pin_the_parameters_better():
     """What the plates buy: three plates give narrower posteriors than one
     (expected, noise-free data at the declared 7 percent)."""
