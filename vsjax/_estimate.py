@@ -17,6 +17,8 @@ contributes once): sqrt((<x^2> - <x>^2) / (N - 1)).  Because the counts do not
 depend on kappa, any number of kappa values, and d/dkappa, reuse one walk.
 """
 
+import dataclasses
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -83,6 +85,7 @@ class Estimate(eqx.Module):
     btdf: Array | None = None
     brdf_stderr: Array | None = None
     btdf_stderr: Array | None = None
+    step_cap: int | None = None  # the steps per photon the walks were capped at
 
 
 def integrals(tally: WalkTally, kappa: Array) -> dict:
@@ -127,7 +130,7 @@ def estimate(tally: WalkTally, kappa: Array, config: Walk) -> Estimate:
         e = jnp.broadcast_to(tally.weight * err / omega, shape)
         angular = dict(brdf=f[0], btdf=f[1], brdf_stderr=e[0], btdf_stderr=e[1])
     return Estimate(
-        **out, dR_dkappa=dR, dT_dkappa=dT, steps_per_photon=tally.steps / N, **angular
+        **out, dR_dkappa=dR, dT_dkappa=dT, steps_per_photon=tally.steps / N, **angular, step_cap=config.n_steps
     )
 
 
@@ -142,6 +145,44 @@ def _jit_walk_batch(config, tau, n, nu_in, phase, keys, kappa, photons=None):
         photons = jnp.full(tau.shape, config.n_photons, jnp.int32)
     one = lambda a: walk(config, a[0], a[1], a[2], a[3], a[6], a[4], a[5])
     return lax.map(one, (tau, n, nu_in, phase, kappa, photons, keys))
+
+
+# steps="auto": the walks go on in chunks of STEP_CHUNK steps until the weight
+# still inside is at most RESIDUAL_SHARE of the smaller standard error of R
+# and T (so the truncation biases R and T by less than a tenth of their MC
+# error), or until AUTO_MAX_STEPS (which sizes the tallies: 6 x 64002 counts)
+STEP_CHUNK = 500
+RESIDUAL_SHARE = 0.1
+AUTO_MAX_STEPS = 64_000
+
+
+@eqx.filter_jit
+def _jit_chunk_batch(config, tau, n, nu_in, phase, keys, kappa, photons, cap, resume=None):
+    """`_jit_walk_batch` for one chunk: the walks capped at `cap` steps, the
+    capped photons kept (`Walk(keep_capped=True)`); `resume`: the previous
+    chunk's (capped, tally), continued."""
+    def one(a):
+        return walk(config, a[0], a[1], a[2], a[3], a[6], a[4], a[5], cap=cap, resume=a[7])
+    return lax.map(one, (tau, n, nu_in, phase, kappa, photons, keys, resume))
+
+
+def settled(est: dict, share: float = RESIDUAL_SHARE) -> Array:
+    """Whether the weight left inside is small against the MC error (`integrals`'s dict)."""
+    return est["residual"] <= share * jnp.minimum(est["R_stderr"], est["T_stderr"])
+
+
+def walk_in_chunks(config, tau, n, nu_in, phase, keys, kappa, photons, share=RESIDUAL_SHARE):
+    """Chunks of `STEP_CHUNK` steps (see above) until every case has `settled`;
+    returns (tally, the cap reached).  The counts are those of one walk capped
+    there (`tests/test_forward.py`)."""
+    cap = min(STEP_CHUNK, config.n_steps)
+    tally, kept = _jit_chunk_batch(config, tau, n, nu_in, phase, keys, kappa, photons, jnp.int32(cap))
+    while True:
+        done = jax.vmap(lambda t, k: settled(integrals(t, k), share))(tally, kappa)
+        if bool(jnp.all(done)) or cap >= config.n_steps:
+            return tally, cap
+        cap = min(cap + STEP_CHUNK, config.n_steps)
+        tally, kept = _jit_chunk_batch(config, tau, n, nu_in, phase, keys, kappa, photons, jnp.int32(cap), (kept, tally))
 
 
 def _phase_for(g, gamma) -> AbstractPhase:
@@ -160,14 +201,18 @@ def check_forward_args(thickness, n, mu, kappa, g, gamma, incidence, photons, st
     check_range("gamma", gamma, 0, low_open=True)
     check_range("incidence", incidence, 0, 90, high_open=True)
     check_count("photons", photons)
-    check_count("steps", steps)
+    if steps != "auto":
+        check_count("steps", steps)
 
 
 def _walk_config(photons, steps, lanes, grid, incidence, precision, front, back, devices=1) -> Walk:
+    auto = steps == "auto"
+    if auto and devices > 1:
+        raise ValueError(f"steps = 'auto' continues walks on one device; devices = {devices} needs a number of steps")
     return Walk(
-        n_photons=photons, n_steps=steps, lanes=lanes, grid=grid,
+        n_photons=photons, n_steps=AUTO_MAX_STEPS if auto else steps, lanes=lanes, grid=grid,
         track_azimuth=grid is not None and bool(np.any(np.asarray(incidence) > 0)),
-        precision=precision, front=front, back=back, devices=devices,
+        precision=precision, front=front, back=back, devices=devices, keep_capped=auto,
     )
 
 
@@ -181,7 +226,7 @@ def forward(
     incidence: float = 0.0,
     *,
     photons: int = 100_000,
-    steps: int = 2000,
+    steps: int | str = 2000,
     seed: int = 0,
     precision: str = "float64",
     grid: AngularGrid | None = None,
@@ -197,7 +242,9 @@ def forward(
     `kappa` absorption probability per interaction, `g` and `gamma` of the
     generalized Henyey-Greenstein phase function (gamma = 1.5: Henyey-Greenstein),
     `incidence` polar angle of the beam in air (degrees), `photons`, `steps` (cap
-    per photon), `seed`, `precision`, `grid` (exit bins for BRDF/BTDF, or None),
+    per photon, or "auto": in chunks until the residual is a tenth of the MC error,
+    `STEP_CHUNK`; the cap reached is `step_cap`), `seed`, `precision`, `grid`
+    (exit bins for BRDF/BTDF, or None),
     `stream` (None: the seed's key; an integer: `fold_in(key, stream)`, as
     `forward_batch`'s `streams`), `devices` (JAX devices sharing the photons;
     the same counts as on one, angular tallies equal to rounding).
@@ -219,7 +266,7 @@ def forward_batch(
     cases: list[dict],
     *,
     photons: int | list[int] = 100_000,
-    steps: int = 2000,
+    steps: int | str = 2000,
     seed: int = 0,
     precision: str = "float64",
     grid: AngularGrid | None = None,
@@ -233,7 +280,8 @@ def forward_batch(
 
     **Arguments:** `cases`, a list of dicts with the keys of `forward`'s physical
     arguments (`gamma` defaults to 1.5, `incidence` to 0); the rest as in `forward`,
-    shared by all cases; `photons` may also be one count per case.  Cases of one
+    shared by all cases (`steps="auto"`: until every case's residual is settled);
+    `photons` may also be one count per case.  Cases of one
     phase-function type share one compilation.  `streams`: None, every case walks
     with the seed's key (common random numbers across cases: differences between
     cases are smooth); or one integer in [0, 2**31) per case, case i walking with
@@ -278,9 +326,12 @@ def forward_batch(
         keys = jnp.broadcast_to(key, (len(full),))
     else:
         keys = jax.vmap(lambda s: jax.random.fold_in(key, s))(jnp.asarray(streams, jnp.uint32))
-    tally = _jit_walk_batch(
-        config, tau, jnp.asarray(col["n"], dtype), nu_in, phase, keys, kappa, jnp.asarray(counts, jnp.int32),
-    )
+    args = (config, tau, jnp.asarray(col["n"], dtype), nu_in, phase, keys, kappa, jnp.asarray(counts, jnp.int32))
+    if steps == "auto":
+        tally, cap = walk_in_chunks(*args)
+        config = dataclasses.replace(config, n_steps=cap, keep_capped=False)  # as reported (the tallies keep their size)
+    else:
+        tally = _jit_walk_batch(*args)
     return [
         estimate(jax.tree_util.tree_map(lambda x: x[i], tally), kappa[i], config) for i in range(len(full))
     ]

@@ -131,6 +131,7 @@ class Walk(eqx.Module):
     front: AbstractFace = Smooth()
     back: AbstractFace = Smooth()
     devices: int = 1
+    keep_capped: bool = False
 
     def __check_init__(self):
         for name in ("n_photons", "n_steps", "lanes", "block"):
@@ -139,6 +140,8 @@ class Walk(eqx.Module):
                 raise ValueError(f"{name} = {v!r} must be an integer >= 1")
         if self.precision not in ("float32", "float64"):
             raise ValueError(f"precision = {self.precision!r} must be 'float32' or 'float64'")
+        if self.keep_capped and self.devices != 1:
+            raise ValueError(f"keep_capped: walks are continued on one device, not devices = {self.devices}")
         check_devices(self.devices)
         if self.generator not in ("hash", "threefry"):
             raise ValueError(f"generator = {self.generator!r} must be 'hash' or 'threefry'")
@@ -167,6 +170,9 @@ Walk.__init__.__doc__ = """**Arguments:**
   generator, slower; for cross-checks of the streams).
 - `devices`: the photons are shared out across the first `devices` JAX devices
   (`_devices.py`); the counts are the same as on one.
+- `keep_capped`: `walk` also returns the photons still inside at the step cap
+  (`Capped`, room for `n_photons`), so that a further walk can continue them
+  (`resume`); one device only.
 """
 
 
@@ -273,10 +279,34 @@ class _Lanes(eqx.Module):
     code: Array
 
 
+# what a photon's walk needs to go on after the step cap
+CAPPED_FIELDS = ("photon", "seed", "step", "z", "ux", "uy", "uz", "m", "pending", "outside")
+
+
+class Capped(eqx.Module):
+    """The photons a walk left inside at its step cap (`Walk(keep_capped=True)`),
+    in the order they were capped; the first `count` entries are photons.  Walked
+    on with `walk(..., resume=(capped, tally))`, each continues exactly as in one
+    longer walk: its random numbers depend only on (key, photon, step)."""
+
+    photon: Array
+    seed: Array
+    step: Array
+    z: Array
+    ux: Array
+    uy: Array
+    uz: Array
+    m: Array
+    pending: Array
+    outside: Array
+    count: Array  # int32
+
+
 def walk(
     config: Walk, tau: Array, n: Array, nu_in: Array, phase: AbstractPhase, key: Array, kappa: Array,
     photons: Array | None = None, measured: Array | None = None, first: Array | int = 0,
-) -> WalkTally:
+    cap: Array | int | None = None, resume: tuple[Capped, WalkTally] | None = None,
+) -> WalkTally | tuple[WalkTally, Capped]:
     """Follow the photons; see the module docstring. Jit with eqx.filter_jit.
 
     ``photons`` (a traced integer, at most ``config.n_photons``) follows fewer
@@ -290,6 +320,13 @@ def walk(
 
     ``first`` (traced): the photons are ``first, ..., first + photons - 1``, so
     several walks (devices, `_devices.py`) share out one photon range exactly.
+
+    Chunks (`cap` traced, at most ``config.n_steps``, which sizes the tallies):
+    photons stop after `cap` steps; with ``config.keep_capped`` the walk also
+    returns them (`Capped`), and ``resume=(capped, tally)`` walks them on to the
+    new `cap`, adding to `tally`: the counts of walks in chunks of 500 steps
+    equal those of one walk to the last cap (`_estimate.forward_batch` with
+    ``steps="auto"``).
     """
     if config.devices > 1:
         return walk_on_devices(config, tau, n, nu_in, phase, key, kappa, photons, measured, first)
@@ -305,6 +342,10 @@ def walk(
         return _rng.uniforms(seed, counter, count, dtype)
 
     K = config.n_steps
+    stop = K if cap is None else jnp.minimum(jnp.asarray(cap, jnp.int32), K)  # the step cap of this walk
+    S = config.n_photons  # room for capped photons (config.keep_capped)
+    if resume is not None:  # the photons to follow are the capped ones, by their place in `Capped`
+        photons, first = resume[0].count, 0
     N = jnp.asarray(config.n_photons if photons is None else photons, jnp.int32)
     first = jnp.asarray(first, jnp.int32)
     end = first + N  # one past the last photon index
@@ -328,7 +369,13 @@ def walk(
 
     def start(lanes: _Lanes, take: Array, photon: Array) -> _Lanes:
         """Begin photons in lanes ``take``: forced first collision, then scatter
-        (smooth faces); or at the front face (rough faces, see `start_rough`)."""
+        (smooth faces); or at the front face (rough faces, see `start_rough`);
+        or, continuing (`resume`), the capped photons at places ``photon``."""
+        if resume is not None:
+            kept = resume[0]
+            new = tuple(jnp.where(take, getattr(kept, f)[photon], getattr(lanes, f)) for f in CAPPED_FIELDS)
+            lanes = eqx.tree_at(lambda s: tuple(getattr(s, f) for f in CAPPED_FIELDS), lanes, new)
+            return eqx.tree_at(lambda s: s.active, lanes, lanes.active | take)
         if not smooth:
             return start_rough(lanes, take, photon)
         seed = _rng.photon_seed(word, photon)
@@ -450,7 +497,7 @@ def walk(
         m_new = lanes.m + jnp.where(at_face, 0, 1)
         k_new = k + 1
         leave = lanes.active & (exits | lost)
-        capped = lanes.active & ~leave & (k_new >= K)
+        capped = lanes.active & ~leave & (k_new >= stop)
         ended = leave | capped
         code = jnp.where(exits, jnp.where(at_back, BACK, FRONT), jnp.where(lost, LOST, INSIDE))
         return eqx.tree_at(
@@ -503,7 +550,7 @@ def walk(
         uz_new = jnp.where(hit, -uz, sz)
         m_new = lanes.m + jnp.where(hit, 0, 1)
         k_new = k + 1
-        capped = lanes.active & ~leave & (k_new >= K)
+        capped = lanes.active & ~leave & (k_new >= stop)
         ended = leave | capped
         code = jnp.where(leave, jnp.where(going_down, BACK, FRONT), INSIDE)
         keep = lambda new, old: jnp.where(lanes.active, new, old)
@@ -519,7 +566,7 @@ def walk(
 
     def record(lanes: _Lanes, tallies):
         """Add the endings of this block to the tallies and clear them."""
-        counts, ang, ang_sq, steps = tallies
+        counts, ang, ang_sq, steps, kept = tallies
         hits = lanes.done.astype(jnp.int32)
         counts = counts.at[lanes.code, lanes.m].add(hits)
         steps = steps + jnp.sum(jnp.where(lanes.done, lanes.step, 0).astype(dtype))
@@ -537,8 +584,15 @@ def walk(
             if measured is not None:
                 seen = left & inside_grid & measured[face, it, ip]
                 counts = counts.at[MEASURED_FRONT + face, lanes.m].add(seen.astype(jnp.int32))
+        if kept is not None:  # the capped photons into the next free places
+            stay = lanes.done & (lanes.code == INSIDE)
+            place = jnp.where(stay, kept.count + jnp.cumsum(stay, dtype=jnp.int32) - 1, S)
+            kept = Capped(
+                *(getattr(kept, f).at[place].set(getattr(lanes, f), mode="drop") for f in CAPPED_FIELDS),
+                count=kept.count + jnp.sum(stay, dtype=jnp.int32),
+            )
         lanes = eqx.tree_at(lambda s: s.done, lanes, jnp.zeros_like(lanes.done))
-        return lanes, (counts, ang, ang_sq, steps)
+        return lanes, (counts, ang, ang_sq, steps, kept)
 
     def block(carry):
         lanes, next_photon, tallies = carry
@@ -572,7 +626,18 @@ def walk(
     if measured is not None and grid is None:
         raise ValueError("measured: needs an angular grid (config.grid)")
     rows = 4 if measured is None else 6
-    tallies = (jnp.zeros((rows, K + 2), jnp.int32), ang, ang_sq, jnp.zeros((), dtype))
+    counts, steps = jnp.zeros((rows, K + 2), jnp.int32), jnp.zeros((), dtype)
+    if resume is not None:  # go on from the earlier chunks' tallies, less the capped photons now walked on
+        kept, before = resume
+        counts = before.counts.at[INSIDE].set(0)
+        steps = before.steps - jnp.sum(jnp.where(jnp.arange(S, dtype=jnp.int32) < kept.count, kept.step, 0).astype(dtype))
+        if grid is not None:
+            ang, ang_sq = before.angular, before.angular_sq
+    kept = None
+    if config.keep_capped:
+        fresh = new_lanes(S)
+        kept = Capped(*(getattr(fresh, f) for f in CAPPED_FIELDS), count=jnp.zeros((), jnp.int32))
+    tallies = (counts, ang, ang_sq, steps, kept)
     lanes = new_lanes(widths[0])
     next_photon = first
     for i, size in enumerate(widths[:-1]):
@@ -585,8 +650,9 @@ def walk(
             (idx,) = jnp.nonzero(lanes.active, size=narrower, fill_value=0)
             lanes = jax.tree_util.tree_map(lambda a: a[idx], lanes)
             lanes = eqx.tree_at(lambda s: s.active, lanes, lanes.active & (jnp.arange(narrower, dtype=jnp.int32) < count))
-    counts, ang, ang_sq, steps = tallies
-    return WalkTally(
-        counts, ang if grid is not None else None, ang_sq if grid is not None else None, N,
-        weight, R_specular, T_direct, steps,
+    counts, ang, ang_sq, steps, kept = tallies
+    tally = WalkTally(
+        counts, ang if grid is not None else None, ang_sq if grid is not None else None,
+        N if resume is None else resume[1].photons, weight, R_specular, T_direct, steps,
     )
+    return tally if kept is None else (tally, kept)
