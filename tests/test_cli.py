@@ -30,6 +30,18 @@ def test_forward_json_has_every_key_and_settings(capsys):
     assert s["thickness"] == 1.55 and s["gamma"] == 1.5 and s["precision"] == "float64"
 
 
+def test_forward_auto_meets_its_target(capsys):
+    """`--preset auto`: more photons than the pilot's 10 000, as many as bring the
+    relative standard errors of R and T under --target; the walks capped at the
+    first 500-step chunk where the residual is a tenth of the smaller stderr."""
+    result = _json(capsys, ["forward", *PLATE, "--preset", "auto", "--target", "0.004", "--json"])
+    assert result["photons"] > 10_000 and result["photons"] % 10_000 == 0
+    assert max(result[f"{k}_stderr"] / result[k] for k in ("R", "T")) <= 0.004
+    assert result["step_cap"] % 500 == 0
+    assert result["residual"] <= 0.1 * min(result["R_stderr"], result["T_stderr"])
+    assert result["settings"]["preset"] == "auto" and result["settings"]["target"] == 0.004
+
+
 def test_same_seed_same_json(capsys):
     a = _json(capsys, ["forward", *PLATE, *SMALL, "--json"])
     b = _json(capsys, ["forward", *PLATE, *SMALL, "--json"])
@@ -49,6 +61,8 @@ def test_same_seed_same_json(capsys):
         ("--incidence", "90", "incidence"),
         ("--photons", "0", "photons"),
         ("--steps", "0", "steps"),
+        ("--steps", "many", "steps"),
+        ("--target", "0", "target"),
         ("--precision", "float16", "precision"),
         ("--front", "beckmann:-0.1", "front"),
         ("--front", "ggx:abc", "front"),

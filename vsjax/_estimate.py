@@ -18,6 +18,7 @@ depend on kappa, any number of kappa values, and d/dkappa, reuse one walk.
 """
 
 import dataclasses
+import math
 
 import equinox as eqx
 import jax
@@ -86,6 +87,7 @@ class Estimate(eqx.Module):
     brdf_stderr: Array | None = None
     btdf_stderr: Array | None = None
     step_cap: int | None = None  # the steps per photon the walks were capped at
+    photons: Array | None = None  # MC photons followed
 
 
 def integrals(tally: WalkTally, kappa: Array) -> dict:
@@ -130,7 +132,8 @@ def estimate(tally: WalkTally, kappa: Array, config: Walk) -> Estimate:
         e = jnp.broadcast_to(tally.weight * err / omega, shape)
         angular = dict(brdf=f[0], btdf=f[1], brdf_stderr=e[0], btdf_stderr=e[1])
     return Estimate(
-        **out, dR_dkappa=dR, dT_dkappa=dT, steps_per_photon=tally.steps / N, **angular, step_cap=config.n_steps
+        **out, dR_dkappa=dR, dT_dkappa=dT, steps_per_photon=tally.steps / N, **angular, step_cap=config.n_steps,
+        photons=tally.photons,
     )
 
 
@@ -200,7 +203,8 @@ def check_forward_args(thickness, n, mu, kappa, g, gamma, incidence, photons, st
     check_range("g", g, -1, 1, low_open=True, high_open=True)
     check_range("gamma", gamma, 0, low_open=True)
     check_range("incidence", incidence, 0, 90, high_open=True)
-    check_count("photons", photons)
+    if photons != "auto":
+        check_count("photons", photons)
     if steps != "auto":
         check_count("steps", steps)
 
@@ -216,6 +220,22 @@ def _walk_config(photons, steps, lanes, grid, incidence, precision, front, back,
     )
 
 
+# photons="auto" (`forward`): a pilot of AUTO_PILOT photons, then as many more
+# as bring the relative standard errors of R and T down to `target`
+AUTO_PILOT = 10_000
+AUTO_MAX_PHOTONS = 10_000_000
+
+
+def photons_for(est: Estimate, target: float, pilot: int = AUTO_PILOT) -> int:
+    """Photons for a relative standard error of at most `target` on R and T,
+    from a walk of `pilot` photons (stderr ~ 1/sqrt(photons)), rounded up to a
+    multiple of the pilot, within [pilot, AUTO_MAX_PHOTONS]."""
+    rel = max((float(getattr(est, f"{k}_stderr")) / float(getattr(est, k)) for k in ("R", "T") if float(getattr(est, k)) > 0),
+              default=0.0)
+    need = math.ceil(pilot * (rel / target) ** 2 / pilot) * pilot
+    return int(min(max(need, pilot), AUTO_MAX_PHOTONS))
+
+
 def forward(
     thickness: float,
     n: float,
@@ -225,7 +245,7 @@ def forward(
     gamma: float = 1.5,
     incidence: float = 0.0,
     *,
-    photons: int = 100_000,
+    photons: int | str = 100_000,
     steps: int | str = 2000,
     seed: int = 0,
     precision: str = "float64",
@@ -235,13 +255,17 @@ def forward(
     back=Smooth(),
     stream: int | None = None,
     devices: int = 1,
+    target: float = 0.007,
 ) -> Estimate:
     """One forward model of a plate.
 
     **Arguments:** `thickness` h (mm), `n` host index, `mu` mean free path (mm),
     `kappa` absorption probability per interaction, `g` and `gamma` of the
     generalized Henyey-Greenstein phase function (gamma = 1.5: Henyey-Greenstein),
-    `incidence` polar angle of the beam in air (degrees), `photons`, `steps` (cap
+    `incidence` polar angle of the beam in air (degrees), `photons` (or "auto":
+    enough for relative standard errors of at most `target` on R and T, the
+    default a tenth of the paper's 7 percent accuracy; `photons_for`; the count
+    used is `photons`), `steps` (cap
     per photon, or "auto": in chunks until the residual is a tenth of the MC error,
     `STEP_CHUNK`; the cap reached is `step_cap`), `seed`, `precision`, `grid`
     (exit bins for BRDF/BTDF, or None),
@@ -252,11 +276,18 @@ def forward(
     **Returns:** an `Estimate`.
     """
     check_forward_args(thickness, n, mu, kappa, g, gamma, incidence, photons, steps)
+    check_range("target", target, 0, 1, low_open=True, high_open=True)
     case = dict(thickness=thickness, n=n, mu=mu, kappa=kappa, g=g, gamma=gamma, incidence=incidence)
-    return forward_batch(
-        [case], photons=photons, steps=steps, seed=seed, precision=precision, grid=grid, lanes=lanes,
+    run = lambda count: forward_batch(
+        [case], photons=count, steps=steps, seed=seed, precision=precision, grid=grid, lanes=lanes,
         front=front, back=back, streams=None if stream is None else [stream], devices=devices,
     )[0]
+    if photons != "auto":
+        return run(photons)
+    pilot = run(AUTO_PILOT)
+    count = photons_for(pilot, target)
+    # the first AUTO_PILOT photons are walked again: the result is that of `count` photons
+    return pilot if count == AUTO_PILOT else run(count)
 
 
 CASE_FIELDS = ("thickness", "n", "mu", "kappa", "g", "gamma", "incidence")
@@ -292,6 +323,8 @@ def forward_batch(
     """
     if not cases:
         return []
+    if isinstance(photons, str):
+        raise ValueError(f"photons = {photons!r}: give a count (photons='auto' is for `forward`, one case at a time)")
     counts = [photons] * len(cases) if isinstance(photons, (int, np.integer)) else list(photons)
     if len(counts) != len(cases):
         raise ValueError(f"photons: {len(counts)} counts for {len(cases)} cases")

@@ -18,6 +18,20 @@ from ._presets import PRESETS
 
 EXIT_USAGE = 2
 
+class _NotSteps(argparse.ArgumentTypeError, ValueError):
+    pass
+
+
+def count_or_auto(text: str):
+    """--steps: a count or `auto`."""
+    if text.strip().lower() == "auto":
+        return "auto"
+    try:
+        return int(text)
+    except ValueError:
+        raise _NotSteps(f"{text!r} is not a whole number of steps or auto") from None
+
+
 _FORWARD_FIELDS = {
     # name: (type, default, help)
     "thickness": (float, None, "plate thickness h, mm (> 0)"),
@@ -30,10 +44,11 @@ _FORWARD_FIELDS = {
     "front": (str, "smooth", "front face: smooth, beckmann:ALPHA or ggx:ALPHA"),
     "back": (str, "smooth", "back face: smooth, beckmann:ALPHA or ggx:ALPHA"),
     "photons": (int, None, "photons to follow (default: from the preset)"),
-    "steps": (int, None, "most steps per photon (default: from the preset)"),
+    "steps": (count_or_auto, None, "most steps per photon, or auto: in chunks of 500 until the weight left inside is a tenth of the MC error (default: from the preset)"),
     "seed": (int, 0, "random seed (common random numbers)"),
     "precision": (str, "float64", "float32 or float64"),
     "devices": (int, 1, "JAX devices sharing the photons (the same counts as on one)"),
+    "target": (float, 0.007, "preset auto: the relative standard error wanted on R and T, (0, 1)"),
 }
 
 
@@ -98,7 +113,7 @@ def _run_forward(case: dict, preset: str) -> dict:
         est = forward(
             case["thickness"], case["n"], case["mu"], case["kappa"], case["g"], case["gamma"], case["incidence"],
             photons=photons, steps=steps, seed=case["seed"], precision=case["precision"], front=front, back=back,
-            devices=case["devices"],
+            devices=case["devices"], target=case["target"],
         )
     except ValueError as err:
         raise UsageError(str(err)) from None
@@ -107,6 +122,8 @@ def _run_forward(case: dict, preset: str) -> dict:
         out[key] = float(getattr(est, key))
         out[f"{key}_stderr"] = float(getattr(est, f"{key}_stderr"))
     out["steps_per_photon"] = float(est.steps_per_photon)
+    # what `auto` chose, as numbers: the same result again with these and a fixed preset
+    out["photons"], out["step_cap"] = int(est.photons), int(est.step_cap)
     out["settings"] = _settings(case, preset)
     return out
 
@@ -133,7 +150,7 @@ def _read_cases(path: str, defaults: dict) -> list[dict]:
             try:
                 value = kind(text)
             except ValueError:
-                raise UsageError(f"--cases {path}, row {i}, column {name}: {text!r} is not a {kind.__name__}") from None
+                raise UsageError(f"--cases {path}, row {i}, column {name}: {text!r} is not a {kind.__name__.replace('_', ' ')}") from None
             if kind is float and not math.isfinite(value):
                 raise UsageError(f"--cases {path}, row {i}, column {name}: {text!r} is not finite")
             case[name] = value
@@ -144,7 +161,7 @@ def _read_cases(path: str, defaults: dict) -> list[dict]:
 def _print_human(result: dict):
     for key in ("R", "T", "R_specular", "T_direct", "A", "residual"):
         print(f"{key:>11} = {result[key]:.6f} +/- {result[key + '_stderr']:.6f}")
-    print(f"{'steps':>11} = {result['steps_per_photon']:.1f} per photon")
+    print(f"{'steps':>11} = {result['steps_per_photon']:.1f} per photon ({result['photons']} photons, capped at {result['step_cap']} steps)")
 
 
 def _forward(args) -> int:
@@ -759,7 +776,8 @@ def build_parser() -> argparse.ArgumentParser:
     fwd = sub.add_parser("forward", help="one forward model of a plate (R, T, ... with standard errors)")
     for name, (kind, default, text) in _FORWARD_FIELDS.items():
         fwd.add_argument(f"--{name}", type=kind, default=default, help=text)
-    fwd.add_argument("--preset", choices=sorted(PRESETS), default="standard", help="photons and steps (see README)")
+    fwd.add_argument("--preset", choices=sorted(PRESETS), default="standard",
+                     help="photons and steps (see README); auto: photons for --target, steps until the residual is negligible")
     fwd.add_argument("--cases", metavar="FILE.csv", help="evaluate many cases: one column per option, one row per case")
     fwd.add_argument("--json", action="store_true", help="print one JSON object (a list with --cases) on stdout")
     fwd.set_defaults(func=_forward)
@@ -783,7 +801,7 @@ def build_parser() -> argparse.ArgumentParser:
     syn.add_argument("--scale-max", type=float, default=0.0, help="per-distribution scale factor in [1-s, 1+s], s in [0, 0.5)")
     syn.add_argument("--smoothing", type=int, default=1, help="noise moving-average width in theta points (>= 1)")
     syn.add_argument("--noise-seed", type=int, default=0, help="seed of the noise")
-    syn.add_argument("--preset", choices=sorted(PRESETS), default="quick")
+    syn.add_argument("--preset", choices=sorted(set(PRESETS) - {"auto"}), default="quick")
     syn.add_argument("--photons", type=int)
     syn.add_argument("--steps", type=int)
     syn.add_argument("--seed", type=int, default=0)
