@@ -33,11 +33,10 @@ import platform
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 import vsjax
-from vsjax._fit import AUTO_FRACTION, FIT_PRESETS, _pilot, auto_settings, fit_wavelength
+from vsjax._fit import AUTO_FRACTION, FIT_PRESETS, auto_settings, evaluate, fit_wavelength
 from vsjax._objective import build_scene
 from vsjax._phase import ghg_mean_cosine
 from vsjax._posterior import SAMPLE_PRESETS, Prior
@@ -188,11 +187,10 @@ def auto_on_bundled(seeds, fit):
     t0 = time.perf_counter()
     settings, report = auto_settings(make, gamma, start)
     t_resolve = time.perf_counter() - t0
-    args = tuple(jnp.asarray(start[k]) for k in ("mu", "kappa", "g")) + (jnp.asarray(gamma, float),
-                                                                       jnp.asarray(settings.photons, jnp.int32))
     values = []
     for seed in range(1, seeds + 1):
-        R, T, *_ = _pilot(make(settings.photons, settings.steps, seed), *args)
+        _, R, T, *_ = evaluate(make(settings.photons, settings.steps, seed), start["mu"], start["kappa"], start["g"], gamma,
+                               settings.photons)
         values.append(np.concatenate([np.asarray(R, float), np.asarray(T, float)]))
     values = np.array(values)
     u = np.asarray(report["relative_uncertainty"])

@@ -6,12 +6,11 @@ same check on the bundled dataset at the default fraction.)"""
 import math
 import os
 
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import vsjax
-from vsjax._fit import _pilot, auto_settings
+from vsjax._fit import auto_settings, evaluate
 from vsjax._objective import build_scene
 
 DATA = os.path.join(os.path.dirname(vsjax.__file__), "data", "example_plates.csv")
@@ -27,15 +26,14 @@ def test_auto_photons_meet_the_target_over_seeds(ds):
     fraction = 1.0  # a coarse target keeps the test small; the rule is the same at 0.1
     make = lambda photons, steps, seed=0: build_scene(ds, 550.0, photons=photons, steps=steps, seed=seed)
     settings, report = auto_settings(make, 1.5, START, fraction=fraction)
-    # the step cap: doubled from 500 until the weight left inside is below a tenth of the target
-    assert settings.steps in (500, 1000, 2000, 4000) and report["residual_max"] < 0.1 * report["target_stderr_min"]
+    # the step cap: the first 500-step chunk where the weight left inside is below a tenth of the target
+    assert settings.steps % 500 == 0 and report["residual_max"] <= 0.1 * report["target_stderr_min"]
     u = np.asarray(report["relative_uncertainty"])
     seeds = 16
     values = []
     for seed in range(1, seeds + 1):  # other seeds than the pilot's
         scene = make(settings.photons, settings.steps, seed)
-        R, T, *_ = _pilot(scene, *(jnp.asarray(START[k]) for k in ("mu", "kappa", "g")), jnp.asarray(1.5),
-                          jnp.asarray(settings.photons, jnp.int32))
+        _, R, T, *_ = evaluate(scene, START["mu"], START["kappa"], START["g"], 1.5, settings.photons)
         values.append(np.concatenate([np.asarray(R), np.asarray(T)]))
     values = np.array(values)
     target = fraction * u * values.mean(0)
@@ -48,3 +46,23 @@ def test_auto_photons_meet_the_target_over_seeds(ds):
     # and not wildly more photons than needed (the 10 percent margin, the worst configuration)
     assert pooled > 0.2, (pooled, settings.photons)
 
+
+
+def test_sample_auto_sizes_the_emulator_as_the_fit_does():
+    """`vsjax sample --preset auto`: the emulator's walks take the fit's auto
+    photons and step cap (never fewer photons than the standard preset's, whose
+    calibration is measured) and the standard sampler budget; a pilot already
+    run (by the fit of raw data) is not run again."""
+    import argparse
+    import dataclasses
+
+    from vsjax._fit import FIT_PRESETS
+    from vsjax._posterior import SAMPLE_PRESETS
+    from vsjax.cli import _auto_sample_settings
+
+    standard = SAMPLE_PRESETS["standard"]
+    for photons, steps in ((50_000, 1500), (1000, 4500)):
+        args = argparse.Namespace(auto_settings=dataclasses.replace(FIT_PRESETS["standard"], photons=photons, steps=steps))
+        s = _auto_sample_settings(None, args, None, None, standard)  # no data needed: the pilot is not rerun
+        assert s.photons == max(photons, standard.photons) and s.steps == steps
+        assert s.target_ess == standard.target_ess and s.points == standard.points

@@ -46,8 +46,9 @@ import numpy as np
 import optimistix as optx
 
 from ._devices import check_devices
-from ._estimate import integrals
-from ._objective import SHAPE_PHOTONS, Scene, joint_chi2, joint_residuals, model_values, phi, profile_kappa, residuals, scene_tally
+from ._objective import (
+    SHAPE_PHOTONS, Scene, joint_chi2, joint_residuals, model_values, phi, profile_kappa, residuals, scene_step_cap, scene_tally,
+)
 from ._phase import ghg_mean_cosine
 from ._slab import check_count, check_range
 
@@ -108,23 +109,15 @@ FIT_PRESETS = {
 AUTO_FRACTION = 0.1
 AUTO_PILOT_PHOTONS = 4000
 AUTO_MIN_PHOTONS = 2000
-AUTO_MAX_STEPS = 64_000
-
-
-@eqx.filter_jit
-def _pilot(scene, mu, kappa, g, gamma, photons):
-    tally = scene_tally(scene, mu, g, gamma, photons)
-    R, T, Rs, Ts = model_values(scene, tally, kappa)
-    residual = jax.vmap(lambda t: integrals(t, kappa)["residual"])(tally)
-    return R, T, Rs, Ts, residual
 
 
 def auto_settings(make_scene, gamma: float, start: dict | None = None, fraction: float = AUTO_FRACTION,
                   base: FitSettings | None = None) -> tuple[FitSettings, dict]:
     """The `auto` preset: photons so that the model's standard error on every
     R and T is `fraction` of the data's relative uncertainty, and the step cap
-    doubled from 500 until the weight left inside after it is below a tenth of
-    that standard error (so truncation biases nothing the fit can see).
+    where the walks, continued in chunks of 500 steps, leave inside a weight
+    below a tenth of that standard error (so truncation biases nothing the fit
+    can see; `_objective.scene_step_cap`).
 
     `make_scene(photons, steps)` builds the scene (`build_scene` with the
     dataset's options); the pilot walks (`AUTO_PILOT_PHOTONS`) run at `start`
@@ -132,18 +125,12 @@ def auto_settings(make_scene, gamma: float, start: dict | None = None, fraction:
     check_range("fraction", fraction, 0, 1, low_open=True)
     base = base or FIT_PRESETS["standard"]
     start = {**DEFAULT_START, **(start or {})}
-    args = tuple(jnp.asarray(start[k]) for k in ("mu", "kappa", "g")) + (jnp.asarray(gamma, float),)
     pilot = AUTO_PILOT_PHOTONS
-    steps = 500
-    while True:
-        scene = make_scene(pilot, steps)
-        R, T, Rs, Ts, residual = (np.asarray(x, float) for x in _pilot(scene, *args, jnp.asarray(pilot, jnp.int32)))
-        u = np.asarray(scene.rel_uncertainty, float)
-        C = R.size
-        target = fraction * u * np.concatenate([R, T])  # absolute stderr wanted, per value
-        if np.all(residual < 0.1 * target.min()) or steps >= AUTO_MAX_STEPS:
-            break
-        steps *= 2
+    scene = make_scene(pilot, base.steps)
+    _, R, T, Rs, Ts, *_ = evaluate(scene, start["mu"], start["kappa"], start["g"], gamma, pilot)
+    u = np.asarray(scene.rel_uncertainty, float)
+    target = fraction * u * np.concatenate([R, T])  # absolute stderr wanted, per value
+    steps, residual = scene_step_cap(scene, start["mu"], start["kappa"], start["g"], gamma, pilot, 0.1 * float(target.min()))
     per_photon = np.concatenate([Rs, Ts]) * math.sqrt(pilot)
     need = int(np.max((per_photon / target) ** 2))
     photons = max(AUTO_MIN_PHOTONS, int(math.ceil(1.1 * need / 1000) * 1000))  # 10 % margin on the pilot's estimate
@@ -151,9 +138,9 @@ def auto_settings(make_scene, gamma: float, start: dict | None = None, fraction:
     settings = dataclasses.replace(base, photons=photons, photons_start=min(photons, max(base.photons_start, photons // 8)),
                                    steps=steps)
     report = dict(fraction=fraction, pilot_photons=pilot, start=start, gamma=float(gamma), photons=photons, steps=steps,
-                  residual_max=float(residual.max()), target_stderr_min=float(target.min()),
+                  residual_max=residual, target_stderr_min=float(target.min()),
                   labels=[f"{p} {a:g}" for p, a in scene.labels], relative_uncertainty=u.tolist(),
-                  stderr_at_photons=(per_photon / math.sqrt(photons)).tolist(), configurations=C)
+                  stderr_at_photons=(per_photon / math.sqrt(photons)).tolist(), configurations=len(R))
     return settings, report
 
 

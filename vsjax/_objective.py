@@ -45,6 +45,7 @@ compiles into one program.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -54,7 +55,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array, lax
 
-from ._estimate import estimate, integrals
+from ._estimate import AUTO_MAX_STEPS, estimate, integrals, walk_in_chunks
 from ._instrument import Goniometer
 from ._interface import AbstractFace, Smooth
 from ._phase import GeneralizedHG, HenyeyGreenstein
@@ -127,10 +128,8 @@ def _phase(scene: Scene, g, gamma):
     return GeneralizedHG(g, jnp.broadcast_to(jnp.asarray(gamma, g.dtype), (C,)))
 
 
-def scene_tally(scene: Scene, mu, g, gamma, photons) -> WalkTally:
-    """Walks of every configuration (leading axis C) at (mu, g, gamma); `photons`
-    a traced count <= scene.config.n_photons (fewer early in a search, same
-    compilation, same first photons)."""
+def _walk_args(scene: Scene, mu, g, gamma, photons) -> tuple:
+    """Per configuration (leading axis C): tau, n, nu_in, phase, photons, key."""
     dtype = scene.config.dtype
     tau = (scene.thickness / mu).astype(dtype)
     phase = jax.tree_util.tree_map(lambda x: x.astype(dtype), _phase(scene, g, gamma))
@@ -138,12 +137,33 @@ def scene_tally(scene: Scene, mu, g, gamma, photons) -> WalkTally:
     count = jnp.broadcast_to(jnp.asarray(photons, jnp.int32), (C,))
     n = jnp.broadcast_to(scene.n.astype(dtype), (C,))
     keys = jax.vmap(lambda c: jax.random.fold_in(scene.key, c))(jnp.arange(C, dtype=jnp.uint32))
-    mapped = (tau, n, scene.nu_in.astype(dtype), phase, count, keys)
+    return tau, n, scene.nu_in.astype(dtype), phase, count, keys
+
+
+def scene_tally(scene: Scene, mu, g, gamma, photons) -> WalkTally:
+    """Walks of every configuration (leading axis C) at (mu, g, gamma); `photons`
+    a traced count <= scene.config.n_photons (fewer early in a search, same
+    compilation, same first photons)."""
+    mapped = _walk_args(scene, mu, g, gamma, photons)
+    zero = jnp.zeros((), scene.config.dtype)
     if scene.measured is None:
-        one = lambda a: walk(scene.config, a[0], a[1], a[2], a[3], a[5], jnp.zeros((), dtype), a[4])
+        one = lambda a: walk(scene.config, a[0], a[1], a[2], a[3], a[5], zero, a[4])
         return lax.map(one, mapped)
-    one = lambda a: walk(scene.config, a[0], a[1], a[2], a[3], a[5], jnp.zeros((), dtype), a[4], a[6])
+    one = lambda a: walk(scene.config, a[0], a[1], a[2], a[3], a[5], zero, a[4], a[6])
     return lax.map(one, mapped + (scene.measured,))
+
+
+def scene_step_cap(scene: Scene, mu, kappa, g, gamma, photons: int, tolerance: float) -> tuple[int, float]:
+    """The step cap at which the weight left inside every configuration is at
+    most `tolerance`, and the largest residual there: the scene's walks (no
+    instrument: the residual does not depend on it) continued in chunks
+    (`_estimate.walk_in_chunks`)."""
+    config = dataclasses.replace(scene.config, n_photons=int(photons), n_steps=AUTO_MAX_STEPS, grid=None, keep_capped=True,
+                                 devices=1)  # a pilot: small, on one device
+    tau, n, nu_in, phase, count, keys = _walk_args(scene, jnp.asarray(mu), jnp.asarray(g), jnp.asarray(gamma), photons)
+    kappa = jnp.full(tau.shape, kappa, config.dtype)
+    tally, cap = walk_in_chunks(config, tau, n, nu_in, phase, keys, kappa, count, tolerance=jnp.asarray(tolerance, config.dtype))
+    return cap, float(jnp.max(jax.vmap(lambda t, k: integrals(t, k)["residual"])(tally, kappa)))
 
 
 def shape_rings(scene: Scene, mu, g, gamma, kappa, photons) -> tuple[Array, Array]:

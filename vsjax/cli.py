@@ -272,7 +272,7 @@ def _fit_settings(args, ds=None):
     s = FIT_PRESETS.get(args.preset, FIT_PRESETS["standard"])
     if args.preset == "auto":
         if getattr(args, "auto_settings", None) is None and ds is not None:
-            args.auto_settings = _resolve_auto(ds, args)
+            args.auto_settings, args.auto_report = _resolve_auto(ds, args)
         s = getattr(args, "auto_settings", None) or s
     changes = {k: getattr(args, k) for k in ("photons", "steps", "seed", "method", "precision", "devices")
                if getattr(args, k, None) is not None}
@@ -307,7 +307,7 @@ def _resolve_auto(ds, args):
         raise UsageError(str(err)) from None
     print(f"auto preset at {w:g} nm: {settings.photons} photons, step cap {settings.steps} (the model's standard error "
           f"{report['fraction']:g} of the data's uncertainty; residual {report['residual_max']:.1e})", file=sys.stderr)
-    return settings
+    return settings, dict(report, wavelength_nm=w)
 
 
 def _fit_json(res) -> dict:
@@ -351,7 +351,7 @@ def _run_fit(ds, args, out, data_path=None):
             per_wavelength_gamma=args.per_wavelength_gamma, settings=_fit_settings(args, ds), wavelengths=wl,
             source=args.source, n=args.n, front=_surface(args.front, "front"), back=_surface(args.back, "back"),
             joint_shape=_JOINT[args.joint_shape], out=out, progress=log,
-            attrs=None if data_path is None else {"data_path": data_path},
+            attrs=_fit_attrs(args, data_path),
             on_wavelength=(lambda k, w: bar.update(k - bar.n)) if bar else None,
         )
     except ValueError as err:
@@ -360,6 +360,17 @@ def _run_fit(ds, args, out, data_path=None):
         if bar:
             bar.close()
     return res
+
+
+def _fit_attrs(args, data_path) -> dict:
+    """What the result file records beside its settings: the preset by name and,
+    for `auto`, the pilot's report (what it measured to choose the numbers)."""
+    attrs = {"preset": args.preset}
+    if data_path is not None:
+        attrs["data_path"] = data_path
+    if getattr(args, "auto_report", None) is not None:
+        attrs["auto_preset"] = json.dumps(args.auto_report)
+    return attrs
 
 
 def _gamma_grid(args):
@@ -431,7 +442,7 @@ class _Stages:
 
 
 def _demo_costs(preset, n_fit, n_sampled, relief, search) -> dict:
-    per_fit, per_search, per_sample = DEMO_COSTS[preset]
+    per_fit, per_search, per_sample = DEMO_COSTS.get(preset, DEMO_COSTS["standard"])
     return dict(validate=2.0, relief=5.0 if relief else 0.0, fit=per_search * search + per_fit * n_fit, model=35.0,
                 sample=per_sample * n_sampled, report=10.0 + 5.0 * n_sampled)
 
@@ -519,6 +530,8 @@ def _demo(args) -> int:
         stages.start("sample", f"posteriors at {', '.join(f'{w:g}' for w in sampled)} nm (Gamma {'fixed' if args.gamma else 'sampled'})")
         rec = json.loads(res.attrs["settings"])
         starts = {w: v for w, v in _starts(res).items() if w in sampled}
+        if args.preset == "auto":  # the fit's pilot sizes the emulator's walks too
+            settings = _auto_sample_settings(ds, args, rec, (args.front, args.back), settings)
         doc["posteriors"] = _sample_starts(ds, starts, settings, out, args, rec, (args.front, args.back))["wavelengths"]
         stages.finish()
     stages.start("report", "the report")
@@ -612,11 +625,32 @@ def _sample_settings(args):
 
     from ._posterior import SAMPLE_PRESETS
 
-    s = SAMPLE_PRESETS[args.preset]
+    s = SAMPLE_PRESETS.get(args.preset, SAMPLE_PRESETS["standard"])  # auto: standard until `_auto_sample_settings`
     changes = {"seed": args.seed, "target_ess": args.ess, "max_steps": args.max_steps, "walkers": args.walkers,
                "devices": getattr(args, "devices", None)}
     try:
         return dataclasses.replace(s, **{k: v for k, v in changes.items() if v is not None})
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+
+
+def _auto_sample_settings(ds, args, rec, faces, settings):
+    """`--preset auto` for the posteriors: the emulator's walks sized as the
+    fit's auto preset (the model's standard error a tenth of the data's
+    uncertainty, `_resolve_auto`; never fewer photons than the standard
+    preset's, whose calibration is measured) and its step cap; the standard
+    sampler budget.  Resolved once, at the wavelength nearest 560 nm."""
+    import argparse
+    import dataclasses
+
+    if getattr(args, "auto_settings", None) is None:
+        ns = argparse.Namespace(wavelengths=args.wavelengths, gamma=args.gamma, gamma_grid=args.gamma_grid,
+                                source=rec["source"], n=args.n, front=faces[0], back=faces[1], seed=args.seed,
+                                precision=None, devices=getattr(args, "devices", None))
+        args.auto_settings, args.auto_report = _resolve_auto(ds, ns)
+    fit = args.auto_settings
+    try:
+        return dataclasses.replace(settings, photons=max(settings.photons, fit.photons), steps=fit.steps)
     except ValueError as err:
         raise UsageError(str(err)) from None
 
@@ -658,6 +692,8 @@ def _sample_job(args, out):
             preset=args.preset, photons=None, steps=None, seed=args.seed, method=None, precision=None, source=args.source,
             n=args.n, front=args.front, back=args.back, joint_shape="auto")
         res = _run_fit(ds, fit_args, os.path.join(out, "fit.nc"), data_path=os.path.abspath(source))
+        for k in ("auto_settings", "auto_report"):  # the fit's auto pilot serves the posterior too
+            setattr(args, k, getattr(fit_args, k, None))
     starts = _starts(res)
     if args.wavelengths:
         keep = set(_wavelength_list(args.wavelengths, "wavelengths"))
@@ -667,6 +703,8 @@ def _sample_job(args, out):
     args.prior_bounds = prior
     rec = json.loads(res.attrs["settings"])
     faces = (rec["front"], rec["back"]) if from_fit else (args.front, args.back)  # a table keeps its file
+    if args.preset == "auto":
+        settings = _auto_sample_settings(ds, args, rec, faces, settings)
     return _sample_starts(ds, starts, settings, out, args, rec, faces)
 
 
@@ -826,7 +864,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--no-modes", action="store_true", help="skip the multimodality check's second ensemble")
     # faces: the relief recovered from the specular peak, as the paper does
     _add_fit_options(demo, "quick", wavelengths=DEMO_WAVELENGTHS, gamma_grid="1.5,2.5,3.5", face="recovered",
-                     presets=("quick", "standard"))
+                     presets=("auto", "quick", "standard"))
     demo.set_defaults(resume_unconverged=False, prior_bounds=None)
 
     rel = sub.add_parser("relief", help="the front-face relief from the specular peak of the BRDF")
@@ -851,7 +889,8 @@ def build_parser() -> argparse.ArgumentParser:
     smp.add_argument("--front", default="smooth", help="front face (raw data): smooth, beckmann:A, ggx:A, table:FILE")
     smp.add_argument("--back", default="smooth", help="back face (raw data)")
     smp.add_argument("--prior", help="override prior bounds: mu=LOW:HIGH,kappa=...,g=...,gamma=... (default: around the fit)")
-    smp.add_argument("--preset", choices=("quick", "standard"), default="standard", help="emulator walks and sampler budget (see README)")
+    smp.add_argument("--preset", choices=("auto", "quick", "standard"), default="standard",
+                     help="emulator walks and sampler budget (see README); auto: the emulator's photons and steps from pilot walks on the data")
     smp.add_argument("--ess", type=int, help="target effective sample size per parameter")
     smp.add_argument("--max-steps", type=int, help="most steps per walker")
     smp.add_argument("--walkers", type=int, help="emcee walkers (>= 8)")
