@@ -62,7 +62,8 @@ def test_sample_auto_sizes_the_emulator_as_the_fit_does():
 
     standard = SAMPLE_PRESETS["standard"]
     for photons, steps in ((50_000, 1500), (1000, 4500)):
-        args = argparse.Namespace(auto_settings=dataclasses.replace(FIT_PRESETS["standard"], photons=photons, steps=steps))
+        fit = dataclasses.replace(FIT_PRESETS["standard"], photons=photons, photons_start=min(photons, 2500), steps=steps)
+        args = argparse.Namespace(auto_settings=fit)
         s = _auto_sample_settings(None, args, None, None, standard)  # no data needed: the pilot is not rerun
         assert s.photons == max(photons, standard.photons) and s.steps == steps
         assert s.target_ess == standard.target_ess and s.points == standard.points
