@@ -1,4 +1,8 @@
-"""Test configuration: float64 available, strict promotion rules."""
+"""Test configuration: float64 available, strict promotion rules, one
+compilation cache for the whole run."""
+
+import os
+import tempfile
 
 import jax
 import pytest
@@ -7,7 +11,24 @@ jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 
-from vsjax._cache import make_room_for_programs  # noqa: E402 (after the configuration)
+from vsjax._cache import enable_compile_cache, make_room_for_programs  # noqa: E402 (after the configuration)
+
+# The workers of one run (and the vsjax processes the tests start, which
+# inherit the variable) share a persistent cache of compiled programs: a
+# program compiled once is loaded, not compiled again, after a worker drops
+# its programs or in a new process.  A folder per run, so runs do not
+# borrow from each other.
+_RUN = os.environ.get("PYTEST_XDIST_TESTRUNUID") or str(os.getpid())
+_OWN_CACHE = "VSJAX_CACHE_DIR" not in os.environ
+os.environ.setdefault("VSJAX_CACHE_DIR", os.path.join(tempfile.gettempdir(), f"vsjax-test-xla-{_RUN}"))
+enable_compile_cache()
+
+
+def pytest_sessionfinish(session):
+    if _OWN_CACHE and not hasattr(session.config, "workerinput"):  # the main process, after every worker
+        import shutil
+
+        shutil.rmtree(os.environ["VSJAX_CACHE_DIR"], ignore_errors=True)
 
 
 @pytest.fixture(autouse=True)

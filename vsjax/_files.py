@@ -4,7 +4,9 @@ before any work.
 Every result file is written beside its final name and moved there with
 `os.replace` (atomic on one file system): a run killed at any moment leaves
 either the previous complete file or the new complete one, never a truncated
-one; at worst a stray `*.tmp*` file, which the next run overwrites.
+one; at worst a stray `*.tmp*` file, which the next run overwrites.  The
+processes of a cluster (`vsjax.cluster`) write the same files under temporary
+names of their own, so on a shared file system they never write into one file.
 """
 
 import os
@@ -14,7 +16,8 @@ import shutil
 def replace_atomically(path: str, write, suffix: str = ".tmp") -> None:
     """`write(tmp)` writes the file to a temporary name; then it becomes `path`.
     `suffix` keeps an extension that a writer insists on (np.savez adds .npz)."""
-    tmp = f"{path}{suffix}"
+    rank = os.environ.get("VSJAX_PROCESS_ID", "0").strip() or "0"
+    tmp = f"{path}{suffix}" if rank == "0" else f"{path}.rank{rank}{suffix}"
     write(tmp)
     os.replace(tmp, path)
 

@@ -913,7 +913,12 @@ def main(argv=None) -> int:
     try:
         args = build_parser().parse_args(argv)
         from ._cache import enable_compile_cache
+        from .cluster import join_from_environment
 
+        try:
+            join_from_environment()  # several processes as one set of devices (vsjax.cluster)
+        except ValueError as err:
+            raise UsageError(str(err)) from None
         enable_compile_cache()
         return args.func(args)
     except UsageError as err:
