@@ -70,3 +70,51 @@ def test_a_device_count_this_machine_lacks_is_refused(bad):
         vsjax.forward(1.0, 1.5, 0.1, 0.0, 0.5, photons=100, steps=10, devices=bad)
     with pytest.raises(ValueError, match=r"^devices = "):
         FitSettings(devices=bad)
+
+
+_PARALLEL = r"""
+import json, sys
+import jax
+import numpy as np
+from vsjax._instrument import Goniometer
+from vsjax._posterior import SampleSettings
+from vsjax._sampling import sample_dataset
+from vsjax._fit import FitSettings
+from vsjax._sweep import fit_dataset
+from vsjax._synth import Noise, synthesize
+
+gon = Goniometer.from_points(np.arange(5.0, 90, 20.0), np.arange(30.0, 180, 60.0), incidence_deg=(0.0, 10.0, 20.0, 30.0, 45.0))
+ds = synthesize(dict(mu=0.1, kappa=0.01, g=0.7, gamma=2.0), [520.0, 560.0, 600.0], {"a": 0.2}, goniometer=gon,
+                brdf_incidences=(10.0, 20.0, 30.0, 45.0), btdf_incidences=(0.0,), photons=2000, steps=300, seed=3,
+                precision="float32", noise=Noise(rel=0.07, scale_max=0.03, seed=1))
+tiny = SampleSettings(photons=300, steps=300, points=40, degree=3, kappa_nodes=5, kappa_degree=4, validation=8, walkers=16,
+                      thin=2, chunk=100, max_steps=200, target_ess=10_000)
+starts = {w: dict(mu=0.1, kappa=0.01, g=0.7, gamma=2.0) for w in (520.0, 600.0)}
+quick = FitSettings(photons=300, photons_start=300, steps=300, restarts=0)
+fits = [fit_dataset(ds, gamma=2.0, settings=quick, central_starts=1, parallel=p) for p in (1, 2)]
+out = {"fit_equal": [bool(np.array_equal(fits[0][k].values, fits[1][k].values)) for k in ("mu", "kappa", "g", "phi", "evaluations")]}
+docs = [sample_dataset(ds, starts, tiny, out=f"{sys.argv[1]}/p{p}", gamma=2.0, check_modes=False, parallel=p) for p in (1, 2)]
+keys = ("mu", "kappa", "g", "mean_cosine")
+out["equal"] = [[e1[k] == e2[k] for k in keys] + [e1["steps"] == e2["steps"]] for e1, e2 in zip(*(d["wavelengths"] for d in docs))]
+try:
+    sample_dataset(ds, starts, tiny, out=f"{sys.argv[1]}/p3", parallel=3)
+except ValueError as err:
+    out["three"] = str(err)
+print(json.dumps(out))
+"""
+
+
+@pytest.mark.skipif(os.environ.get("VSJAX_SLOW") != "1", reason="about 90 s: run with VSJAX_SLOW=1 (the CI budget)")
+def test_wavelengths_on_two_devices_give_the_results_of_one_at_a_time(tmp_path):
+    """`parallel=2`: the sweep's two sides fitted at once, and two wavelengths
+    sampled at once, each on a device of its own: the fitted parameters, Phi
+    and evaluations, and every posterior summary (medians, intervals,
+    diagnostics, steps) are those of one wavelength at a time; a third
+    wavelength slot is refused."""
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2", "JAX_PLATFORMS": "cpu"}
+    done = subprocess.run([sys.executable, "-c", _PARALLEL, str(tmp_path)], capture_output=True, text=True, env=env, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    out = json.loads(done.stdout.strip().splitlines()[-1])
+    assert out["fit_equal"] == [True] * 5
+    assert out["equal"] == [[True] * 5] * 2
+    assert "parallel = 3 must be an integer within [1, 2]" in out["three"]

@@ -14,6 +14,11 @@
 and after every wavelength `summary.json` (atomic).  A wavelength whose
 posterior file exists with the same data and settings is not redone; one
 made with other settings is refused (choose another folder).
+
+`parallel=D` samples D wavelengths at once, each on a JAX device of its own
+(threads; the walks, the emulator and the vectorised log-probability release
+Python while they run): each wavelength's posterior is computed as it would be
+alone (`tests/test_sampling.py`), only the order in which they finish changes.
 """
 
 from __future__ import annotations
@@ -21,7 +26,9 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -80,15 +87,25 @@ def wavelength_entry(post, emu_report: dict, wl: float, wall_s: float) -> dict:
 def sample_dataset(ds, starts: dict, settings: SampleSettings, *, out: str, gamma: float | None = None,
                    prior: dict | None = None, angles=PAPER_ANGLES, plates=None, source="auto", n=None, front=None, back=None,
                    face_specs=("smooth", "smooth"), check_modes: bool = True, redo_unconverged: bool = False,
-                   progress=None, on_stage=None) -> dict:
+                   progress=None, on_stage=None, parallel: int = 1) -> dict:
     """Sample every wavelength of `starts` ({nm: {mu, kappa, g, gamma}}, from a
     point fit) into folder `out` (module docstring).  `gamma` fixes Gamma;
     `prior` overrides bounds of `Prior.around` ({name: (low, high)}).
     `redo_unconverged`: continue the chains of wavelengths that did not
     converge (with this call's budget: `max_steps`, `target_ess`).
-    `progress(msg)`; `on_stage(wl, stage, done, total)` for progress bars.
+    `progress(msg)`; `on_stage(wl, stage, done, total)` for progress bars
+    (not called with `parallel` > 1); `parallel`: wavelengths at once, one
+    JAX device each (module docstring).
     **Returns:** the summary document (also in `out/summary.json`)."""
+    import jax
+
     from ._interface import Smooth
+
+    available = len(jax.devices())
+    if not (isinstance(parallel, int) and 1 <= parallel <= available):
+        raise ValueError(f"parallel = {parallel!r} must be an integer within [1, {available}] (the JAX devices here)")
+    if parallel > 1 and settings.devices != 1:
+        raise ValueError(f"parallel = {parallel}: each wavelength takes one device; devices = {settings.devices} must be 1")
 
     front = Smooth() if front is None else front
     back = Smooth() if back is None else back
@@ -109,11 +126,17 @@ def sample_dataset(ds, starts: dict, settings: SampleSettings, *, out: str, gamm
         if redo_unconverged:
             doc["wavelengths"] = [e for e in doc["wavelengths"] if e["converged"]]
     done = {e["wavelength_nm"] for e in doc["wavelengths"]}
+    todo = []
     for wl in sorted(starts, key=lambda w: abs(w - 560.0)):
         if float(wl) in done:
             if progress:
                 progress(f"{wl:g} nm: done earlier")
-            continue
+        else:
+            todo.append(wl)
+    lock = threading.Lock()  # one writer of summary.json at a time
+    free = list(jax.devices()[:parallel])  # devices not in use by a wavelength
+
+    def one(wl):
         t0 = time.perf_counter()
         s = dict(starts[wl])
         if gamma is not None:
@@ -127,7 +150,7 @@ def sample_dataset(ds, starts: dict, settings: SampleSettings, *, out: str, gamm
                             photons=settings.photons, steps=settings.steps, seed=settings.seed, precision=settings.precision,
                             front=front, back=back, devices=settings.devices)
         tag = _tag(wl)
-        stage = (lambda st, i, k: on_stage(wl, st, i, k)) if on_stage else None
+        stage = (lambda st, i, k: on_stage(wl, st, i, k)) if on_stage and parallel == 1 else None
         say = (lambda m: progress(f"{wl:g} nm: {m}")) if progress else None
         post, emu, emu_report = sample_wavelength(scene, pr, s, settings, folder=out, tag=tag, check_modes=check_modes,
                                                   progress=say, on_stage=stage)
@@ -139,13 +162,32 @@ def sample_dataset(ds, starts: dict, settings: SampleSettings, *, out: str, gamm
             summary=json.dumps(entry), emulator=json.dumps(emu_report), wavelength_nm=float(wl),
             labels=json.dumps([list(x) for x in scene.labels]))
         _save_idata(post.idata, os.path.join(out, f"posterior_{tag}.nc"))
-        doc["wavelengths"].append(entry)
-        doc["wavelengths"].sort(key=lambda e: e["wavelength_nm"])
-        doc["budget"] = budget
-        _write_json_atomic(doc, summary_path)
+        with lock:
+            doc["wavelengths"].append(entry)
+            doc["wavelengths"].sort(key=lambda e: e["wavelength_nm"])
+            doc["budget"] = budget
+            _write_json_atomic(doc, summary_path)
         if progress:
             m = entry["mean_cosine"]
             progress(f"{wl:g} nm: {post.status}; mean cosine {m['median']:.4f} [{m['q05']:.4f}, {m['q95']:.4f}] ({wall:.0f} s)")
+
+    def on_a_device(wl):
+        with lock:
+            device = free.pop()
+        try:
+            with jax.default_device(device):
+                one(wl)
+        finally:
+            with lock:
+                free.append(device)
+
+    if parallel == 1:
+        for wl in todo:
+            one(wl)
+    else:
+        with ThreadPoolExecutor(parallel) as pool:
+            for job in [pool.submit(on_a_device, wl) for wl in todo]:
+                job.result()  # the first error, after the others have finished
     return doc
 
 

@@ -51,9 +51,12 @@ import hashlib
 import json
 import math
 import os
+import threading
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -325,6 +328,7 @@ def fit_dataset(
     attrs: dict | None = None,
     progress: Callable[[str], None] | None = None,
     on_wavelength: Callable[[int, float], None] | None = None,
+    parallel: int = 1,
 ):
     """Fit every wavelength of `ds` (see the module docstring).
 
@@ -341,7 +345,10 @@ def fit_dataset(
     (the paper's BTDF chi^2 in the search); `out` the result file (netCDF; resumed if it
     exists); `attrs` extra attributes of the result (not part of its settings,
     e.g. the data file's path); `progress(msg)` and
-    `on_wavelength(k, nm)` callbacks (after the k-th finished wavelength).
+    `on_wavelength(k, nm)` callbacks (after the k-th finished wavelength);
+    `parallel=2`: after the central wavelength, the two sides of the sweep
+    (each warm-started only from its own neighbours) at once, each on a JAX
+    device of its own; the results are those of `parallel=1`.
 
     **Returns:** the result as an `xarray.Dataset`.
     """
@@ -359,6 +366,11 @@ def fit_dataset(
         raise ValueError(f"gamma = {gamma!r} must be > 0")
     if joint_shape not in (True, False, "auto"):
         raise ValueError(f"joint_shape = {joint_shape!r} must be True, False or 'auto'")
+    if parallel not in (1, 2) or parallel > len(jax.devices()):
+        raise ValueError(f"parallel = {parallel!r} must be 1 or 2 (the two sides of the sweep), at most the "
+                         f"{len(jax.devices())} JAX devices here")
+    if parallel > 1 and settings.devices != 1:
+        raise ValueError(f"parallel = {parallel}: each side of the sweep takes one device; devices = {settings.devices} must be 1")
     base = {**DEFAULT_START, **(start or {})}
     thin = thinnest_plate(ds)
     joint = joint_shape is True or (
@@ -389,13 +401,17 @@ def fit_dataset(
         use = joint or (search and joint_shape == "auto")
         return thin if use and shape_unusable(ds, thin, w) is None else None
 
-    for i, j in _order(wl, start_nm):
+    lock = threading.Lock()
+
+    def fit_one(i, j):
+        """Wavelength i, warm-started from its finished neighbour j."""
+        nonlocal labels_ref, finished, gamma_search
         w = float(wl[i])
         n_w = float(host_index(ds, w)) if n is None else float(n)
         if labels_ref is None:
             labels_ref = scene_at(w, 1.5 if gamma is None else gamma).labels
         if i in done:
-            continue
+            return
         t0 = time.perf_counter()
         neighbour = done[j][0] if j is not None and j in done else None
         meta = {}
@@ -433,12 +449,32 @@ def fit_dataset(
         fit.wall_s = time.perf_counter() - t0
         fit.evaluations = sum(f.evaluations for f in fits)
         meta["R_E"], meta["T_E"] = np.asarray(scene.R_E, float), np.asarray(scene.T_E, float)
-        done[i] = (fit, meta)
-        finished += 1
-        if out is not None:
-            _write_atomic(_result_dataset(wl, labels_ref, done, record, digest, gamma_search, attrs), out)
+        with lock:
+            done[i] = (fit, meta)
+            finished += 1
+            if out is not None:
+                _write_atomic(_result_dataset(wl, labels_ref, done, record, digest, gamma_search, attrs), out)
         if progress:
             progress(f"{w:g} nm: mu {fit.mu:.4g} kappa {fit.kappa:.3g} g {fit.g:.4f} Phi {fit.phi:.2e} ({fit.wall_s:.1f} s)")
         if on_wavelength:
-            on_wavelength(finished, w)
+            with lock:
+                on_wavelength(finished, w)
+
+    order = _order(wl, start_nm)
+    if parallel == 1:
+        for i, j in order:
+            fit_one(i, j)
+    else:  # the centre, then the two sides at once, each on a device of its own
+        fit_one(*order[0])
+        c = order[0][0]
+        sides = [[(i, j) for i, j in order[1:] if i > c], [(i, j) for i, j in order[1:] if i < c]]
+
+        def side_on(device, side):
+            with jax.default_device(device):
+                for i, j in side:
+                    fit_one(i, j)
+
+        with ThreadPoolExecutor(2) as pool:
+            for job in [pool.submit(side_on, d, side) for d, side in zip(jax.devices()[:2], sides)]:
+                job.result()
     return _result_dataset(wl, labels_ref, done, record, digest, gamma_search, attrs)

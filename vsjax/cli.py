@@ -353,6 +353,7 @@ def _run_fit(ds, args, out, data_path=None):
             joint_shape=_JOINT[args.joint_shape], out=out, progress=log,
             attrs=_fit_attrs(args, data_path),
             on_wavelength=(lambda k, w: bar.update(k - bar.n)) if bar else None,
+            parallel=args.parallel if args.command == "fit" else min(args.parallel, 2),
         )
     except ValueError as err:
         raise UsageError(str(err)) from None
@@ -690,7 +691,7 @@ def _sample_job(args, out):
         fit_args = argparse.Namespace(
             wavelengths=args.wavelengths, gamma=args.gamma, gamma_grid=args.gamma_grid, per_wavelength_gamma=False,
             preset=args.preset, photons=None, steps=None, seed=args.seed, method=None, precision=None, source=args.source,
-            n=args.n, front=args.front, back=args.back, joint_shape="auto")
+            n=args.n, front=args.front, back=args.back, joint_shape="auto", command="sample", parallel=args.parallel)
         res = _run_fit(ds, fit_args, os.path.join(out, "fit.nc"), data_path=os.path.abspath(source))
         for k in ("auto_settings", "auto_report"):  # the fit's auto pilot serves the posterior too
             setattr(args, k, getattr(fit_args, k, None))
@@ -736,7 +737,8 @@ def _sample_starts(ds, starts, settings, out, args, rec, faces):
             ds, starts, settings, out=out, gamma=args.gamma, prior=getattr(args, "prior_bounds", None), angles=rec["angles"],
             plates=rec["plates"], source=rec["source"], n=args.n, front=_surface(faces[0], "front"),
             back=_surface(faces[1], "back"), face_specs=faces, check_modes=not args.no_modes,
-            redo_unconverged=args.resume_unconverged, progress=lambda m: print(m, file=sys.stderr), on_stage=on_stage)
+            redo_unconverged=args.resume_unconverged, progress=lambda m: print(m, file=sys.stderr), on_stage=on_stage,
+            parallel=getattr(args, "parallel", None) or 1)
     except ValueError as err:
         raise UsageError(str(err)) from None
     finally:
@@ -805,6 +807,8 @@ def _add_fit_options(p, preset_default: str, wavelengths=None, gamma_grid="1.5,2
     p.add_argument("--seed", type=int, help="random seed (common random numbers)")
     p.add_argument("--precision", choices=("float32", "float64"))
     p.add_argument("--devices", type=int, help=_DEVICES_HELP)
+    p.add_argument("--parallel", type=int, default=1,
+                   help="wavelengths at once, each on a JAX device of its own (the fit: the two sides of the sweep, 1 or 2)")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
 
 
@@ -896,6 +900,7 @@ def build_parser() -> argparse.ArgumentParser:
     smp.add_argument("--walkers", type=int, help="emcee walkers (>= 8)")
     smp.add_argument("--seed", type=int, help="random seed (walks and sampler)")
     smp.add_argument("--devices", type=int, help=_DEVICES_HELP)
+    smp.add_argument("--parallel", type=int, default=1, help="wavelengths sampled at once, each on a JAX device of its own")
     smp.add_argument("--no-modes", action="store_true", help="skip the second, dispersed ensemble of the multimodality check")
     smp.add_argument("--resume-unconverged", action="store_true", help="continue the chains that did not converge")
     smp.add_argument("--json", action="store_true", help="print one JSON object on stdout")
