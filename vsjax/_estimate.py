@@ -237,7 +237,7 @@ def photons_for(est: Estimate, target: float, pilot: int = AUTO_PILOT) -> int:
     multiple of the pilot, within [pilot, AUTO_MAX_PHOTONS]."""
     rel = max((float(getattr(est, f"{k}_stderr")) / float(getattr(est, k)) for k in ("R", "T") if float(getattr(est, k)) > 0),
               default=0.0)
-    need = math.ceil(pilot * (rel / target) ** 2 / pilot) * pilot
+    need = math.ceil((rel / target) ** 2) * pilot
     return int(min(max(need, pilot), AUTO_MAX_PHOTONS))
 
 
@@ -269,11 +269,11 @@ def forward(
     generalized Henyey-Greenstein phase function (gamma = 1.5: Henyey-Greenstein),
     `incidence` polar angle of the beam in air (degrees), `photons` (or "auto":
     enough for relative standard errors of at most `target` on R and T, the
-    default a tenth of the paper's 7 percent accuracy; `photons_for`; the count
-    used is `photons`), `steps` (cap
-    per photon, or "auto": in chunks until the residual is a tenth of the MC error,
-    `STEP_CHUNK`; the cap reached is `step_cap`), `seed`, `precision`, `grid`
-    (exit bins for BRDF/BTDF, or None),
+    default a tenth of the paper's 7 percent accuracy, `photons_for`; the count
+    used is the result's `photons`), `steps` (cap per photon, or "auto": in
+    chunks of `STEP_CHUNK` until the residual is a tenth of the MC error; the
+    cap reached is `step_cap`), `seed`, `precision`, `grid` (exit bins for
+    BRDF/BTDF, or None),
     `stream` (None: the seed's key; an integer: `fold_in(key, stream)`, as
     `forward_batch`'s `streams`), `devices` (JAX devices sharing the photons;
     the same counts as on one, angular tallies equal to rounding).

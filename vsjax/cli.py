@@ -18,6 +18,7 @@ from ._presets import PRESETS
 
 EXIT_USAGE = 2
 
+
 class _NotSteps(argparse.ArgumentTypeError, ValueError):
     pass
 
