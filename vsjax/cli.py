@@ -355,6 +355,7 @@ def _run_fit(ds, args, out, data_path=None):
             attrs=_fit_attrs(args, data_path),
             on_wavelength=(lambda k, w: bar.update(k - bar.n)) if bar else None,
             parallel=args.parallel if args.command == "fit" else min(args.parallel, 2),
+            central_starts=1 if args.preset == "quick" else 3,  # quick: only the Gamma search's (or the default) start
         )
     except ValueError as err:
         raise UsageError(str(err)) from None
@@ -523,7 +524,8 @@ def _demo(args) -> int:
     panels = {f"fit_{q.lower()}_{plate}_{centre:g}nm.png": (plate, q) for plate in map(str, ds["plate"].values) for q in ("BRDF", "BTDF")}
     figures = list(panels)
     if not all(os.path.exists(os.path.join(out, f)) for f in figures):  # else drawn before, from this same fit
-        model = _model_distributions(res, ds, centre, front, back, photons=4 * _fit_settings(args).photons)
+        more = 1 if args.preset == "quick" else 4  # the fit's photons, or four times (smoother lines)
+        model = _model_distributions(res, ds, centre, front, back, photons=more * _fit_settings(args).photons)
         for name, (plate, q) in panels.items():
             save_figure(plot_fit_distributions(ds, model, plate, centre, q, log=True), os.path.join(out, name), 110)
     stages.finish()
