@@ -390,11 +390,9 @@ def fit_dataset(
         progress(f"resuming: {len(done)} of {wl.size} wavelengths already fitted")
     finished = len(done)
 
-    def scene_at(w, g_value, shape_plate=None, search=False):
-        # the search's fits all take the GHG sampler (exactly HG at Gamma 3/2):
-        # one compilation for the whole grid instead of a second for its 1.5
+    def scene_at(w, g_value, shape_plate=None):
         return build_scene(
-            ds, w, gamma_fixed_hg=(g_value == 1.5 and not search), angles=angles, weights=weights, plates=plates, source=source, n=n,
+            ds, w, gamma_fixed_hg=(g_value == 1.5), angles=angles, weights=weights, plates=plates, source=source, n=n,
             photons=settings.photons, steps=settings.steps, seed=settings.seed, precision=settings.precision,
             front=front, back=back, shape_plate=shape_plate, devices=settings.devices,
         )
@@ -422,7 +420,7 @@ def fit_dataset(
         if gamma is None and (per_wavelength_gamma or gamma_search is None):
             warm = base if neighbour is None else dict(mu=neighbour.mu, kappa=neighbour.kappa, g=neighbour.g)
             gs, searched = search_gamma(
-                ds, w, lambda gm: scene_at(w, gm, shape_at(w, search=True), search=True), warm, settings, n_w, front, back, gamma_grid,
+                ds, w, lambda gm: scene_at(w, gm, shape_at(w, search=True)), warm, settings, n_w, front, back, gamma_grid,
                 progress,
                 warm=neighbour is not None,
             )
