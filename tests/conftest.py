@@ -37,3 +37,17 @@ def _room_for_programs():
     process nears the kernel's memory-map limit (past it XLA crashes)."""
     yield
     make_room_for_programs(share=0.4, warn=False)
+
+
+# The longest test files first (measured: the kill-and-resume matrix ~220 s,
+# test_fit's Gamma search ~170 s, the sample CLI ~80 s, the README commands
+# ~65 s): started early, they run beside the many short tests instead of
+# leaving one worker alone at the end.  Whole files move, so module fixtures
+# are still made once per file.
+_LONG_FIRST = ("test_kill_resume.py", "test_fit.py", "test_cli_sample.py", "test_readme.py", "test_devices.py",
+               "test_peak.py", "test_rough.py", "test_notebooks.py")
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: i for i, name in enumerate(_LONG_FIRST)}
+    items.sort(key=lambda item: rank.get(item.nodeid.split("::")[0].rsplit("/", 1)[-1], len(rank)))
