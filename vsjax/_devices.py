@@ -64,3 +64,30 @@ def walk_on_devices(config, tau, n, nu_in, phase, key, kappa, photons=None, meas
     # (the photons); the psums make every output the same on all devices
     run = jax.shard_map(share, mesh=mesh, in_specs=PartitionSpec(AXIS), out_specs=PartitionSpec(), check_vma=False)
     return run(jnp.arange(D, dtype=jnp.int32))
+
+
+def run_on_devices(tasks, count: int) -> None:
+    """Run the callables `tasks` in `count` threads, each task with a JAX device
+    of its own (`jax.default_device`, which is per thread) taken from the first
+    `count` devices and given back when it ends: independent jobs (wavelengths,
+    the sweep's two sides) at once.  The first error is raised after the others
+    have finished."""
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    lock = threading.Lock()
+    free = list(jax.devices()[:count])
+
+    def on_a_device(task):
+        with lock:
+            device = free.pop()
+        try:
+            with jax.default_device(device):
+                task()
+        finally:
+            with lock:
+                free.append(device)
+
+    with ThreadPoolExecutor(count) as pool:
+        for job in [pool.submit(on_a_device, t) for t in tasks]:
+            job.result()

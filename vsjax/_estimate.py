@@ -174,20 +174,24 @@ def settled(est: dict, share: float = RESIDUAL_SHARE) -> Array:
     return est["residual"] <= share * jnp.minimum(est["R_stderr"], est["T_stderr"])
 
 
+@eqx.filter_jit
+def _all_settled(tally, kappa, tolerance=None):
+    def done_at(t, k):
+        est = integrals(t, k)
+        return settled(est) if tolerance is None else est["residual"] <= tolerance
+
+    return jnp.all(jax.vmap(done_at)(tally, kappa))
+
+
 def walk_in_chunks(config, tau, n, nu_in, phase, keys, kappa, photons, tolerance=None):
     """Chunks of `STEP_CHUNK` steps (see above) until every case has `settled`
     (or, given `tolerance`, until every residual is at most that); returns
     (tally, the cap reached).  The counts are those of one walk capped there
     (`tests/test_chunks.py`)."""
-    def done_at(t, k):
-        est = integrals(t, k)
-        return settled(est) if tolerance is None else est["residual"] <= tolerance
-
     cap = min(STEP_CHUNK, config.n_steps)
     tally, kept = _jit_chunk_batch(config, tau, n, nu_in, phase, keys, kappa, photons, jnp.int32(cap))
     while True:
-        done = jax.vmap(done_at)(tally, kappa)
-        if bool(jnp.all(done)) or cap >= config.n_steps:
+        if bool(_all_settled(tally, kappa, tolerance)) or cap >= config.n_steps:
             return tally, cap
         cap = min(cap + STEP_CHUNK, config.n_steps)
         tally, kept = _jit_chunk_batch(config, tau, n, nu_in, phase, keys, kappa, photons, jnp.int32(cap), (kept, tally))

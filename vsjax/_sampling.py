@@ -18,7 +18,7 @@ made with other settings is refused (choose another folder).
 `parallel=D` samples D wavelengths at once, each on a JAX device of its own
 (threads; the walks, the emulator and the vectorised log-probability release
 Python while they run): each wavelength's posterior is computed as it would be
-alone (`tests/test_sampling.py`), only the order in which they finish changes.
+alone (`tests/test_devices.py`), only the order in which they finish changes.
 """
 
 from __future__ import annotations
@@ -28,10 +28,10 @@ import json
 import os
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
+from ._devices import run_on_devices
 from ._files import replace_atomically, write_text
 from ._objective import PAPER_ANGLES, build_scene
 from ._posterior import (
@@ -134,7 +134,6 @@ def sample_dataset(ds, starts: dict, settings: SampleSettings, *, out: str, gamm
         else:
             todo.append(wl)
     lock = threading.Lock()  # one writer of summary.json at a time
-    free = list(jax.devices()[:parallel])  # devices not in use by a wavelength
 
     def one(wl):
         t0 = time.perf_counter()
@@ -171,23 +170,11 @@ def sample_dataset(ds, starts: dict, settings: SampleSettings, *, out: str, gamm
             m = entry["mean_cosine"]
             progress(f"{wl:g} nm: {post.status}; mean cosine {m['median']:.4f} [{m['q05']:.4f}, {m['q95']:.4f}] ({wall:.0f} s)")
 
-    def on_a_device(wl):
-        with lock:
-            device = free.pop()
-        try:
-            with jax.default_device(device):
-                one(wl)
-        finally:
-            with lock:
-                free.append(device)
-
     if parallel == 1:
         for wl in todo:
             one(wl)
     else:
-        with ThreadPoolExecutor(parallel) as pool:
-            for job in [pool.submit(on_a_device, wl) for wl in todo]:
-                job.result()  # the first error, after the others have finished
+        run_on_devices([lambda wl=wl: one(wl) for wl in todo], parallel)
     return doc
 
 

@@ -54,12 +54,12 @@ import os
 import threading
 import time
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._devices import run_on_devices
 from ._estimate import forward
 from ._files import replace_atomically
 from ._fit import DEFAULT_START, FitSettings, PointFit, fit_chi2, fit_wavelength
@@ -469,12 +469,5 @@ def fit_dataset(
         c = order[0][0]
         sides = [[(i, j) for i, j in order[1:] if i > c], [(i, j) for i, j in order[1:] if i < c]]
 
-        def side_on(device, side):
-            with jax.default_device(device):
-                for i, j in side:
-                    fit_one(i, j)
-
-        with ThreadPoolExecutor(2) as pool:
-            for job in [pool.submit(side_on, d, side) for d, side in zip(jax.devices()[:2], sides)]:
-                job.result()
+        run_on_devices([lambda side=side: [fit_one(i, j) for i, j in side] for side in sides], 2)
     return _result_dataset(wl, labels_ref, done, record, digest, gamma_search, attrs)
