@@ -10,6 +10,7 @@ keep walks short for CI.
 
 import json
 import math
+from types import SimpleNamespace
 
 import equinox as eqx
 import jax.numpy as jnp
@@ -17,12 +18,13 @@ import numpy as np
 import pytest
 
 import vsjax
-from vsjax._fit import FitSettings, fit_wavelength, nelder_mead
+from vsjax._fit import FitSettings, fit_chi2, fit_wavelength, nelder_mead
 from vsjax._objective import (
     SHAPE_PHOTONS, SHAPE_STREAM, build_scene, goniometer_for, model_values, normal_btdf_rings, phi_at_kappa, profile_kappa,
     scene_tally, shape_residuals, shape_rings,
 )
-from vsjax._sweep import _interval_from_parabola, fit_dataset
+from vsjax._interface import Smooth
+from vsjax._sweep import PROFILE_REPEATS, _interval_from_parabola, _repeats, btdf_chi2, fit_dataset
 from vsjax._synth import synthesize
 from vsjax._instrument import Goniometer
 
@@ -165,6 +167,48 @@ def test_gamma_interval_is_local_and_scaled_by_the_misfit():
     assert hi - lo == pytest.approx(2 * (min(chi2) / dof / a) ** 0.5, abs=1e-9)
 
 
+def test_gamma_interval_accounts_for_the_profiles_noise():
+    """The same chi^2 profile with MC noise of its own: noise small against the
+    rise across the grid widens the interval (in quadrature, by about the
+    vertex's linearized spread); noise that could flatten the parabola leaves
+    Gamma undetermined (the case of the bundled PMMA's quick search: rises of
+    5-30 against a noise of ~20 per value)."""
+    grid = (1.5, 2.0, 2.5, 3.0, 3.5)
+    a, x0 = 40.0, 2.3
+    chi2 = [a * (g - x0) ** 2 + 30 for g in grid]
+    _, (lo0, hi0), _, _ = _interval_from_parabola(grid, chi2)
+    noise = 0.5
+    best, (lo, hi), determined, note = _interval_from_parabola(grid, chi2, noise=noise)
+    assert determined and "MC noise" in note and best == pytest.approx(x0, abs=1e-9)
+    # the vertex x1 - slope / (2 a) through 2.0, 2.5, 3.0 (h = 0.5): sd(slope) =
+    # noise / (sqrt(2) h), sd(a) = noise sqrt(6) / (2 h^2), at the vertex 2.3
+    h, s = 0.5, 2 * a * (2.5 - x0)
+    sd = math.hypot(noise / (math.sqrt(2) * h) / (2 * a), s / (2 * a * a) * noise * math.sqrt(6) / (2 * h * h))
+    half0 = (hi0 - lo0) / 2
+    assert (hi - lo) / 2 == pytest.approx(math.hypot(half0, sd), rel=0.1)
+    best, (lo, hi), determined, note = _interval_from_parabola(grid, chi2, noise=20.0)
+    assert not determined and (lo, hi) == (1.5, 3.5) and "MC noise" in note and "mean cosine" in note
+    # the redraws are on a fixed stream: the same answer every time
+    assert _interval_from_parabola(grid, chi2, noise=3.0) == _interval_from_parabola(grid, chi2, noise=3.0)
+
+
+def test_profile_repeats_are_independent_streams_of_both_criteria(sphere_data):
+    """The Gamma profile's noise comes from chi^2 at a fit re-evaluated on other
+    streams: for the joint objective (a scene with the shape) and for the
+    paper's BTDF criterion (no shape) the repeats differ from the fit's own
+    value and from each other, and are reproducible."""
+    fit = SimpleNamespace(mu=0.1, kappa=0.01, g=0.7, gamma=1.5)
+    settings = FitSettings(photons=1000, photons_start=500, steps=400)
+    for shape_plate in ("a", None):
+        scene = build_scene(sphere_data, 560.0, photons=1000, steps=400, gamma_fixed_hg=True, shape_plate=shape_plate)
+        own = fit_chi2(scene, fit, 1000)[0] if shape_plate else btdf_chi2(
+            sphere_data, "a", 560.0, fit, 1.5, settings, Smooth(), Smooth())[0]
+        args = (scene, fit, 1000, sphere_data, "a", 560.0, 1.5, settings, Smooth(), Smooth())
+        reps = _repeats(*args)
+        assert len(set(reps + [own])) == PROFILE_REPEATS + 1 and np.all(np.isfinite(reps)), (shape_plate, own, reps)
+        assert _repeats(*args) == reps
+
+
 def test_round_trip_within_the_mc_uncertainty(sphere_data):
     """Gamma fixed at the truth: the fit lands within 4 linearized MC standard
     deviations (model and data noise together) of the generating values."""
@@ -185,7 +229,8 @@ def test_gamma_search_on_thin_plates_finds_gamma():
     """Plates of h/mu 2, 3, 5, where the normal-incidence BTDF shape feels Gamma
     (the fit issue's numbers), Gamma 2.5, data without added noise: the search
     (the BTDF shape joined to the inner fits) says Gamma is determined, its 68
-    percent half-width is below 0.5, and the truth lies within 3 of them."""
+    percent half-width (the profile's own MC noise included) is below 0.5, and
+    the truth lies within 3 of them."""
     truth = dict(mu=0.1, kappa=0.01, g=0.7, gamma=2.5)
     gon = Goniometer.from_points(np.arange(5.0, 90, 10.0), np.arange(30.0, 180, 60.0), incidence_deg=(0.0, 10.0, 20.0, 30.0, 45.0))
     ds = synthesize(truth, [560.0], PLATES, goniometer=gon, brdf_incidences=(10.0, 20.0, 30.0, 45.0), btdf_incidences=(0.0,),
@@ -197,6 +242,9 @@ def test_gamma_search_on_thin_plates_finds_gamma():
     half = (hi - lo) / 2
     assert gs["determined"] and half < 0.5, gs
     assert abs(gs["gamma"] - truth["gamma"]) < 3 * half, gs
+    # the profile's noise was measured on streams of their own at every grid value
+    assert len(gs["repeats"]) == len(gs["grid"]) and gs["noise"] > 0, gs
+    assert all(len(set(r)) == len(r) and gs["chi2"][k] not in r for k, r in enumerate(gs["repeats"])), gs
     assert float(res["gamma"].values[0]) == gs["gamma"]
 
 

@@ -14,10 +14,16 @@ per wavelength), written to `out` after every wavelength and resumed from it.
    fits a quarter grid step either side of its vertex, and the parabola again
    give the minimum and the interval
    where chi^2 rises by 1 (68 percent for one parameter; by chi2_min/dof where
-   that exceeds 1, the errors scaled to the misfit).  If the parabola does not
-   open upwards or the interval reaches the ends of the grid, the data do not pin
-   Gamma: the result says so (`gamma_determined = False`, the interval is the
-   whole grid) and only the mean cosine is meaningful.
+   that exceeds 1, the errors scaled to the misfit).  The profile has MC noise
+   of its own: each grid value's chi^2 is re-evaluated at its fit on
+   `PROFILE_REPEATS` other streams, their pooled scatter is the noise of one
+   value, and the parabola is redrawn with that noise; Gamma counts as
+   determined only if nearly all redraws still curve upwards with the vertex
+   inside the grid, and the interval widens by the vertices' spread.  If the
+   parabola does not open upwards, or the noise could flatten it, or the
+   interval reaches the ends of the grid, the data do not pin Gamma: the
+   result says so (`gamma_determined = False`, the interval is the whole grid)
+   and only the mean cosine is meaningful.
    With `joint_shape` (by default in the search, and in the sweep's fits
    when that plate is optically thin, `JOINT_MAX_TAU`) that plate's BTDF shape
    also joins the inner fits, where it was measured (`_objective.Shape`),
@@ -55,6 +61,7 @@ import threading
 import time
 from collections.abc import Callable
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -82,6 +89,15 @@ SUSPICIOUS = 3.0
 # 1.5-3.5 at h/mu 13) and its rings' MC noise moved a fit further along the
 # valley (mu -53 against -38 percent), at 30 percent more cost per evaluation
 JOINT_MAX_TAU = 6.0
+# the profile's noise: chi^2 at each grid value's fit re-evaluated on this many
+# streams of their own (fold_in(key, PROFILE_STREAM + r); the paper's criterion:
+# seed + PROFILE_STREAM + r).  Measured on the bundled PMMA (quick preset, rough
+# faces): one chi^2 value scatters by ~20 between streams (the narrow ring at
+# the normal carries most of it), the grid's chi^2 differences were 5-30, and
+# the repeats cost ~5 percent of the search (one evaluation each, against
+# 26-62 for an inner fit)
+PROFILE_REPEATS = 3
+PROFILE_STREAM = 2**29
 # two fits are the same minimum when their parameters agree this well (relative)
 SAME_MINIMUM = 0.02
 
@@ -95,6 +111,8 @@ class GammaSearch:
     chi2: tuple[float, ...]
     points: int  # residuals in chi^2 (BTDF rings; with joint_shape also the integrals)
     note: str
+    noise: float = 0.0  # MC standard deviation of one chi^2 value (pooled over `repeats`)
+    repeats: tuple = ()  # per grid value: chi^2 at its fit on PROFILE_REPEATS other streams
 
 
 def thinnest_plate(ds) -> str:
@@ -120,36 +138,90 @@ def btdf_chi2(ds, plate, wl, fit: PointFit, n, settings: FitSettings, front, bac
     return float(np.sum((s * fT - fE) ** 2 / sigma2)), int(fE.size)
 
 
-def _interval_from_parabola(grid, chi2, dof: int | None = None):
+def _parabolas(x, c):
+    """Vertex and curvature of the parabola through the lowest point of each row
+    of `c` (values at sorted `x`) and its two neighbours (chi^2 is not a parabola
+    over the whole range: it climbs steeply towards small Gamma)."""
+    i = np.clip(np.argmin(c, axis=-1), 1, x.size - 2)
+    x0, x1, x2 = x[i - 1], x[i], x[i + 1]
+    c0, c1, c2 = (np.take_along_axis(c, (i + d)[..., None], -1)[..., 0] for d in (-1, 0, 1))
+    d0, d2 = (c0 - c1) / (x0 - x1), (c2 - c1) / (x2 - x1)  # slopes from the lowest point
+    a = (d2 - d0) / (x2 - x0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        vertex = x1 - (d0 * (x2 - x1) + d2 * (x1 - x0)) / (x2 - x0) / (2 * a)
+    return vertex, a
+
+
+# draws of the profile's noise that decide whether Gamma is determined
+NOISE_DRAWS = 4000
+# Gamma is determined only if this share of the noisy profiles still curves
+# upwards with its vertex inside the grid
+NOISE_CONFIDENCE = 0.95
+
+
+def _interval_from_parabola(grid, chi2, dof: int | None = None, noise: float = 0.0):
     """(Gamma, interval, determined, note) from chi^2 on a Gamma grid: the
-    parabola through the lowest point and its two neighbours (chi^2 is not a
-    parabola over the whole range: it climbs steeply towards small Gamma), the
-    interval where it rises by 1, or by chi2_min / dof when the fit is worse
-    than its errors say (the Birge ratio: the errors are scaled to match)."""
+    parabola through the lowest point and its two neighbours, the interval where
+    it rises by 1, or by chi2_min / dof when the fit is worse than its errors
+    say (the Birge ratio: the errors are scaled to match).
+
+    `noise`: the standard deviation of each chi^2 value from the model's MC
+    noise (`search_gamma` measures it).  The parabola is redrawn with that noise
+    added (`NOISE_DRAWS` draws, a fixed stream): Gamma is determined only if
+    `NOISE_CONFIDENCE` of them still curve upwards with the vertex inside the
+    grid, and the interval widens by the vertices' spread (in quadrature)."""
     order = np.argsort(np.asarray(grid, float))
     g, c = np.asarray(grid, float)[order], np.asarray(chi2, float)[order]
     lo_end, hi_end = float(g[0]), float(g[-1])
+    whole = (lo_end, hi_end)
+    lowest = float(g[np.argmin(c)])
     if g.size < 3:
-        return float(g[np.argmin(c)]), (lo_end, hi_end), False, "fewer than 3 Gamma values"
-    i = min(max(int(np.argmin(c)), 1), g.size - 2)
-    a, b, _ = np.polyfit(g[i - 1:i + 2], c[i - 1:i + 2], 2)
+        return lowest, whole, False, "fewer than 3 Gamma values"
+    best, a = (float(v[0]) for v in _parabolas(g, c[None]))
     if not a > 0:
-        return float(g[np.argmin(c)]), (lo_end, hi_end), False, (
+        return lowest, whole, False, (
             "chi^2 does not curve upwards in Gamma: the data do not pin Gamma, only the mean cosine is determined"
         )
-    best = -b / (2 * a)
     rise, note = 1.0, "chi^2 parabola, interval where it rises by 1"
     if dof and float(np.min(c)) > dof:
         rise = float(np.min(c)) / dof
         note = f"chi^2 parabola; chi2_min/dof = {rise:.2f} > 1, interval where it rises by that much"
     half = math.sqrt(rise / a)
+    if noise > 0:
+        noisy = c + np.random.default_rng(0).normal(0.0, noise, (NOISE_DRAWS, c.size))
+        v, a_n = _parabolas(g, noisy)
+        held = (a_n > 0) & (v > lo_end) & (v < hi_end)
+        if held.mean() < NOISE_CONFIDENCE:
+            return min(max(best, lo_end), hi_end), whole, False, (
+                f"the chi^2 profile's MC noise ({noise:.3g} per value) could flatten it or move its minimum out of "
+                f"the grid ({100 * (1 - held.mean()):.0f} percent of noisy redraws): the data do not pin Gamma at "
+                "this accuracy, only the mean cosine is determined"
+            )
+        spread = 0.5 * float(np.subtract(*np.percentile(v[held], [84, 16])))
+        half = math.hypot(half, spread)
+        note += f", widened by the vertex's spread under the profile's MC noise ({noise:.3g} per value)"
     lo, hi = best - half, best + half
     if lo <= lo_end or hi >= hi_end or not (lo_end <= best <= hi_end):
-        best = min(max(best, lo_end), hi_end)
-        return float(best), (lo_end, hi_end), False, (
+        return min(max(best, lo_end), hi_end), whole, False, (
             "the data do not pin Gamma within the searched range: only the mean cosine is determined"
         )
-    return float(best), (float(lo), float(hi)), True, note
+    return best, (lo, hi), True, note
+
+
+def _repeats(scene, fit, photons, ds, plate, wl, n, settings, front, back) -> list[float]:
+    """chi^2 at `fit` on `PROFILE_REPEATS` streams of their own (other keys, the
+    same parameters): their scatter is the MC noise of one profile value."""
+    if scene.shape is None:
+        return [btdf_chi2(ds, plate, wl, fit, n, dataclasses.replace(settings, seed=settings.seed + PROFILE_STREAM + r),
+                          front, back)[0] for r in range(PROFILE_REPEATS)]
+    return [fit_chi2(eqx.tree_at(lambda s: s.key, scene, jax.random.fold_in(scene.key, PROFILE_STREAM + r)), fit, photons)[0]
+            for r in range(PROFILE_REPEATS)]
+
+
+def _pooled_sd(samples) -> float:
+    """The standard deviation pooled over groups of repeated values."""
+    ss = sum(float(np.sum((np.asarray(x) - np.mean(x)) ** 2)) for x in samples)
+    return math.sqrt(ss / sum(len(x) - 1 for x in samples))
 
 
 def search_gamma(ds, wl, scene_for, start, settings: FitSettings, n, front, back, grid=GAMMA_GRID, progress=None, warm=False):
@@ -157,7 +229,7 @@ def search_gamma(ds, wl, scene_for, start, settings: FitSettings, n, front, back
     fits).  `warm`: `start` is a neighbour's optimum (every later Gamma is
     warm-started from the previous one anyway)."""
     thinnest = thinnest_plate(ds)
-    fits, chi2, points = [], [], 0
+    fits, chi2, repeats, points = [], [], [], 0
 
     def fit_at(gamma, cur, warm_start):
         nonlocal points
@@ -169,8 +241,9 @@ def search_gamma(ds, wl, scene_for, start, settings: FitSettings, n, front, back
             c, points = fit_chi2(scene, fit, settings.photons)
         fits.append(fit)
         chi2.append(c)
+        repeats.append(_repeats(scene, fit, settings.photons, ds, thinnest, wl, n, settings, front, back))
         if progress:
-            progress(f"Gamma {gamma:.3g}: chi2 {c:.1f}")
+            progress(f"Gamma {gamma:.3g}: chi2 {c:.1f} (on other streams {', '.join(f'{x:.1f}' for x in repeats[-1])})")
 
     def keeping_mean_cosine(fit, gamma):  # the direction R and T barely feel
         g = ghg_g_for_mean_cosine(jnp.asarray(fit.mean_cosine), jnp.asarray(gamma))
@@ -178,7 +251,7 @@ def search_gamma(ds, wl, scene_for, start, settings: FitSettings, n, front, back
 
     for gamma in grid:
         fit_at(gamma, keeping_mean_cosine(fits[-1], gamma) if fits else dict(start), warm or bool(fits))
-    best, interval, determined, note = _interval_from_parabola(grid, chi2, points)
+    best, interval, determined, note = _interval_from_parabola(grid, chi2, points, _pooled_sd(repeats))
     if determined:
         # two more inner fits, a quarter of the grid step either side of the
         # vertex: the parabola then runs through nearer points, so the coarse
@@ -188,8 +261,9 @@ def search_gamma(ds, wl, scene_for, start, settings: FitSettings, n, front, back
         for x in (best - h, best + h):
             fit_at(x, keeping_mean_cosine(near, x), True)
         grid = (*grid, best - h, best + h)
-        best, interval, determined, note = _interval_from_parabola(grid, chi2, points)
-    return GammaSearch(best, interval, determined, tuple(grid), tuple(chi2), points, note), fits
+        best, interval, determined, note = _interval_from_parabola(grid, chi2, points, _pooled_sd(repeats))
+    return GammaSearch(best, interval, determined, tuple(grid), tuple(chi2), points, note, _pooled_sd(repeats),
+                       tuple(tuple(r) for r in repeats)), fits
 
 
 def _order(wavelengths: np.ndarray, start_nm: float) -> list[tuple[int, int | None]]:
@@ -301,7 +375,8 @@ def _load_done(out, digest):
     gamma_search = None
     if gs:
         d = json.loads(gs)
-        gamma_search = GammaSearch(**{**d, "interval": tuple(d["interval"]), "grid": tuple(d["grid"]), "chi2": tuple(d["chi2"])})
+        gamma_search = GammaSearch(**{**d, "interval": tuple(d["interval"]), "grid": tuple(d["grid"]), "chi2": tuple(d["chi2"]),
+                                      "repeats": tuple(tuple(r) for r in d.get("repeats", ()))})
     return done, gamma_search
 
 
