@@ -40,7 +40,7 @@ def _room_for_programs():
 
 
 # The longest test files first (measured: the kill-and-resume matrix ~220 s,
-# test_fit's Gamma search ~170 s, the sample CLI ~80 s, the README commands
+# test_fit's Gamma search ~130 s, the sample CLI ~80 s, the README commands
 # ~65 s): started early, they run beside the many short tests instead of
 # leaving one worker alone at the end.  Whole files move, so module fixtures
 # are still made once per file.

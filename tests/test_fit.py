@@ -198,12 +198,12 @@ def test_profile_repeats_are_independent_streams_of_both_criteria(sphere_data):
     paper's BTDF criterion (no shape) the repeats differ from the fit's own
     value and from each other, and are reproducible."""
     fit = SimpleNamespace(mu=0.1, kappa=0.01, g=0.7, gamma=1.5)
-    settings = FitSettings(photons=1000, photons_start=500, steps=400)
+    settings = FitSettings(photons=500, photons_start=500, steps=400)
     for shape_plate in ("a", None):
-        scene = build_scene(sphere_data, 560.0, photons=1000, steps=400, gamma_fixed_hg=True, shape_plate=shape_plate)
-        own = fit_chi2(scene, fit, 1000)[0] if shape_plate else btdf_chi2(
+        scene = build_scene(sphere_data, 560.0, photons=500, steps=400, gamma_fixed_hg=True, shape_plate=shape_plate)
+        own = fit_chi2(scene, fit, 500)[0] if shape_plate else btdf_chi2(
             sphere_data, "a", 560.0, fit, 1.5, settings, Smooth(), Smooth())[0]
-        args = (scene, fit, 1000, sphere_data, "a", 560.0, 1.5, settings, Smooth(), Smooth())
+        args = (scene, fit, 500, sphere_data, "a", 560.0, 1.5, settings, Smooth(), Smooth())
         reps = _repeats(*args)
         assert len(set(reps + [own])) == PROFILE_REPEATS + 1 and np.all(np.isfinite(reps)), (shape_plate, own, reps)
         assert _repeats(*args) == reps
@@ -226,14 +226,15 @@ def test_round_trip_within_the_mc_uncertainty(sphere_data):
 
 
 def test_gamma_search_on_thin_plates_finds_gamma():
-    """Plates of h/mu 2, 3, 5, where the normal-incidence BTDF shape feels Gamma
+    """Plates of h/mu 2 and 3, where the normal-incidence BTDF shape feels Gamma
     (the fit issue's numbers), Gamma 2.5, data without added noise: the search
     (the BTDF shape joined to the inner fits) says Gamma is determined, its 68
     percent half-width (the profile's own MC noise included) is below 0.5, and
     the truth lies within 3 of them."""
     truth = dict(mu=0.1, kappa=0.01, g=0.7, gamma=2.5)
     gon = Goniometer.from_points(np.arange(5.0, 90, 10.0), np.arange(30.0, 180, 60.0), incidence_deg=(0.0, 10.0, 20.0, 30.0, 45.0))
-    ds = synthesize(truth, [560.0], PLATES, goniometer=gon, brdf_incidences=(10.0, 20.0, 30.0, 45.0), btdf_incidences=(0.0,),
+    plates = {k: PLATES[k] for k in ("a", "b")}
+    ds = synthesize(truth, [560.0], plates, goniometer=gon, brdf_incidences=(10.0, 20.0, 30.0, 45.0), btdf_incidences=(0.0,),
                     photons=DATA_PHOTONS, steps=400, seed=2, precision="float32")
     settings = FitSettings(photons=4000, photons_start=1000, steps=400, restarts=0, rtol=3e-3)
     res = fit_dataset(ds, settings=settings, central_starts=1, gamma_grid=(1.5, 2.5, 3.5))

@@ -8,6 +8,7 @@ tally plus the reference's quadrature error.
 """
 
 import math
+import os
 
 import equinox as eqx
 import jax
@@ -64,7 +65,12 @@ def test_single_scattering_brdf_matches_the_analytic_model(name, incidence):
     assert abs(float(e.lost) - totals.loss) < 4 * binomial(totals.loss) + totals.transmittance_error
 
 
-@pytest.mark.parametrize("name", ["beckmann", "ggx"])
+# GGX's limit in CI would repeat Beckmann's (the same face code; GGX's own
+# sampling is checked against its analytic model below): 22 s of the budget
+_GGX_SLOW = pytest.mark.skipif(os.environ.get("VSJAX_SLOW") != "1", reason="22 s: run with VSJAX_SLOW=1 (the CI budget)")
+
+
+@pytest.mark.parametrize("name", ["beckmann", pytest.param("ggx", marks=_GGX_SLOW)])
 def test_roughness_to_zero_is_the_smooth_face(name):
     """alpha -> 0 gives the smooth-face R and T of the PMMA plate, and the
     specular fraction of a bare face, within 4 combined standard errors."""
