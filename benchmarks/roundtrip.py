@@ -18,7 +18,8 @@ data's own MC noise is a fraction of the fit's.
    10 noise seeds on the same walks (`add_noise`), Gamma fixed: mean, spread and
    worst of the fitted parameters against the truth.
 
-Prints the tables and writes benchmarks/results/roundtrip.json.
+Prints the tables and writes benchmarks/results/roundtrip.json
+(`--searched-only`: part 2 alone, into roundtrip_searched.json).
 """
 
 import argparse
@@ -87,7 +88,7 @@ def searched_gamma(ds, truth, preset):
     return dict(
         wall_s=time.perf_counter() - t0, gamma=float(r["gamma"]), gamma_error=float(r["gamma"]) / truth["gamma"] - 1,
         gamma_interval=[lo, hi], gamma_determined=gs["determined"], gamma_grid=gs["grid"], chi2=gs["chi2"],
-        interval_contains_truth=bool(lo <= truth["gamma"] <= hi),
+        interval_contains_truth=bool(lo <= truth["gamma"] <= hi), chi2_noise=gs.get("noise"),
         mean_cosine_error=float(r["mean_cosine"]) / mc_true - 1,
         **{f"{k}_error": float(r[k]) / truth[k] - 1 for k in KEYS},
     )
@@ -102,6 +103,8 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--data-photons", type=int, default=400_000)
     ap.add_argument("--seeds", type=int, default=10)
+    ap.add_argument("--searched-only", action="store_true",
+                    help="only the Gamma-searched rows (about 20 minutes), into results/roundtrip_searched.json")
     args = ap.parse_args(argv)
     sets = SETS[:2] if args.quick else SETS
     presets = ("standard",) if args.quick else ("standard", "precise")
@@ -112,7 +115,7 @@ def main(argv=None):
         presets={p: dataclasses.asdict(FIT_PRESETS[p]) for p in ("standard", "precise")},
         fixed=[], searched=[], noise=[],
     )
-    path = os.path.join(HERE, "results", "roundtrip.json")
+    path = os.path.join(HERE, "results", "roundtrip_searched.json" if args.searched_only else "roundtrip.json")
 
     def save():
         with open(path, "w") as f:
@@ -122,10 +125,10 @@ def main(argv=None):
     print("| set (mu, kappa, g, Gamma) | preset | mu | kappa | g | mean cosine | evaluations | s |")
     print("|---|---|---|---|---|---|---|---|")
     clean = []
-    for truth in sets:
+    for truth in sets[:1] if args.searched_only else sets:
         ds = data(truth, args.data_photons)
         clean.append(ds)
-        for preset in presets:
+        for preset in () if args.searched_only else presets:
             row = dict(truth=truth, preset=preset, **fixed_gamma(ds, truth, preset))
             out["fixed"].append(row)
             save()
@@ -134,8 +137,8 @@ def main(argv=None):
                   + f" | {row['evaluations']} | {row['wall_s']:.0f} |", flush=True)
 
     print("\n## Gamma searched, noise-free, standard preset: error %")
-    print("| set | plates | Gamma | interval | determined | mean cosine | mu | kappa | g | s |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("| set | plates | Gamma | interval | determined | chi^2 noise | mean cosine | mu | kappa | g | s |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for truth, ds in zip(sets[:1], clean):
         for thin in (False, True):
             d = data(truth, args.data_photons, thin=True) if thin else ds
@@ -144,14 +147,14 @@ def main(argv=None):
             save()
             lo, hi = row["gamma_interval"]
             print(f"| {truth['mu']}, {truth['kappa']}, {truth['g']}, {truth['gamma']} | {'paper + h/mu 2' if thin else 'paper'} | "
-                  f"{row['gamma']:.3f} ({pct(row['gamma_error'])}) | [{lo:.2f}, {hi:.2f}] | {row['gamma_determined']} | "
+                  f"{row['gamma']:.3f} ({pct(row['gamma_error'])}) | [{lo:.2f}, {hi:.2f}] | {row['gamma_determined']} | {row['chi2_noise']:.2f} | "
                   + " | ".join(pct(row[k]) for k in ("mean_cosine_error", "mu_error", "kappa_error", "g_error"))
                   + f" | {row['wall_s']:.0f} |", flush=True)
 
     print(f"\n## The paper's noise (7 %, scale within 3 %), {seeds} seeds, Gamma fixed, standard preset: error %")
     print("| set | | mu | kappa | g | mean cosine |")
     print("|---|---|---|---|---|---|")
-    for truth, ds in zip(sets[:1], clean):
+    for truth, ds in zip(sets[:1], [] if args.searched_only else clean):
         errs = []
         for seed in range(seeds):
             noisy = add_noise(ds, Noise(rel=0.07, scale_max=0.03, seed=100 + seed))

@@ -8,6 +8,8 @@ capped in walks exactly as in the longer walk: the integer counts must agree
 exactly (float64), the float sums to rounding.
 """
 
+import os
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -21,7 +23,10 @@ from vsjax._walk import INSIDE, AngularGrid, Walk, walk
 ROUGH = dict(front=vsjax.Rough(vsjax.Beckmann(0.1)), back=vsjax.Rough(vsjax.Beckmann(0.2)))
 
 
-@pytest.mark.parametrize("faces", ["smooth", "rough"])
+# smooth faces in CI would repeat the rough case (their capped state is a
+# subset of it): left to VSJAX_SLOW=1, the 15-minute CI budget
+@pytest.mark.parametrize("faces", [pytest.param("smooth", marks=pytest.mark.skipif(
+    os.environ.get("VSJAX_SLOW") != "1", reason="15 s, the rough case covers it: run with VSJAX_SLOW=1")), "rough"])
 def test_walks_in_chunks_count_as_one_longer_walk(faces):
     """Caps 400, 800, ..., 2000 in five chunks give the counts, the measured-bin
     counts and the step total of one walk capped at 2000; the angular sums agree

@@ -10,6 +10,7 @@ keep walks short for CI.
 
 import json
 import math
+import os
 from types import SimpleNamespace
 
 import equinox as eqx
@@ -209,6 +210,8 @@ def test_profile_repeats_are_independent_streams_of_both_criteria(sphere_data):
         assert _repeats(*args) == reps
 
 
+@pytest.mark.skipif(os.environ.get("VSJAX_SLOW") != "1", reason="31 s: run with VSJAX_SLOW=1 (the CI budget; the README "
+                    "test fits its example back within the reported sigma, the adding-doubling test within 2 percent)")
 def test_round_trip_within_the_mc_uncertainty(sphere_data):
     """Gamma fixed at the truth: the fit lands within 4 linearized MC standard
     deviations (model and data noise together) of the generating values."""

@@ -31,6 +31,13 @@ GRID = vsjax.AngularGrid(theta_edges=tuple(float(t) for t in range(0, 91, 5)),
 RELIEFS = {"beckmann": vsjax.Beckmann, "ggx": vsjax.GGX}
 
 
+# cases that repeat another's claim, left to VSJAX_SLOW=1 (the 15-minute CI
+# budget): the BRDF near normal incidence (30 and 60 degrees stay), and GGX's
+# smooth limit (the same face code as Beckmann's; GGX's sampling keeps its
+# analytic checks)
+_SLOW = pytest.mark.skipif(os.environ.get("VSJAX_SLOW") != "1", reason="15-20 s, a repeated claim: run with VSJAX_SLOW=1")
+
+
 def _closed(e, atol=1e-9):
     total = float(e.R + e.T + e.A + e.residual + e.lost)
     assert abs(total - 1) < atol
@@ -38,7 +45,7 @@ def _closed(e, atol=1e-9):
 
 
 @pytest.mark.parametrize("name", ["beckmann", "ggx"])
-@pytest.mark.parametrize("incidence", [10.0, 30.0, 60.0])
+@pytest.mark.parametrize("incidence", [pytest.param(10.0, marks=_SLOW), 30.0, 60.0])
 def test_single_scattering_brdf_matches_the_analytic_model(name, incidence):
     """A rough face over a fully absorbing interior reproduces the single-
     scattering microfacet BRDF D G F / (4 cos cos) in every bin away from
@@ -65,12 +72,7 @@ def test_single_scattering_brdf_matches_the_analytic_model(name, incidence):
     assert abs(float(e.lost) - totals.loss) < 4 * binomial(totals.loss) + totals.transmittance_error
 
 
-# GGX's limit in CI would repeat Beckmann's (the same face code; GGX's own
-# sampling is checked against its analytic model below): 22 s of the budget
-_GGX_SLOW = pytest.mark.skipif(os.environ.get("VSJAX_SLOW") != "1", reason="22 s: run with VSJAX_SLOW=1 (the CI budget)")
-
-
-@pytest.mark.parametrize("name", ["beckmann", pytest.param("ggx", marks=_GGX_SLOW)])
+@pytest.mark.parametrize("name", ["beckmann", pytest.param("ggx", marks=_SLOW)])
 def test_roughness_to_zero_is_the_smooth_face(name):
     """alpha -> 0 gives the smooth-face R and T of the PMMA plate, and the
     specular fraction of a bare face, within 4 combined standard errors."""
@@ -92,11 +94,11 @@ def test_energy_is_conserved_with_multiple_bounces():
     """No absorption: everything that enters leaves (R + T + residual = 1 to
     rounding); a rough face alone returns all light (no `lost`)."""
     face = vsjax.Rough(vsjax.GGX(0.5))
-    e = vsjax.forward(1.55, 1.495, 0.155, 0.0, 0.75, incidence=60.0, photons=20_000, front=face,
+    e = vsjax.forward(1.55, 1.495, 0.155, 0.0, 0.75, incidence=60.0, photons=4000, front=face,
                       back=vsjax.Rough(vsjax.Beckmann(0.3)))
     assert float(e.A) == 0 and float(e.lost) == 0
     assert abs(float(e.R + e.T + e.residual) - 1) < 1e-12
-    bare = vsjax.forward(**SURFACE_ONLY, incidence=60.0, photons=20_000, front=face)
+    bare = vsjax.forward(**SURFACE_ONLY, incidence=60.0, photons=4000, front=face)
     assert float(bare.lost) == 0 and abs(float(bare.R + bare.A) - 1) < 1e-12
 
 

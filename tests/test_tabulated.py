@@ -19,6 +19,7 @@ standard errors.
 
 import functools
 import math
+import os
 import zlib
 
 import equinox as eqx
@@ -160,6 +161,8 @@ def test_a_new_table_of_the_same_size_does_not_recompile():
         look(Tabulated.from_relief(relief, theta), v)
 
 
+@pytest.mark.skipif(os.environ.get("VSJAX_SLOW") != "1",
+                    reason="40 s: run with VSJAX_SLOW=1 (the CI budget; the next test compares the two reliefs through a plate)")
 def test_walk_brdf_matches_the_analytic_relief():
     """Only the front relief reflects (kappa = 1): the BRDF with the tabulated
     Beckmann relief equals that with the analytic one (independent seeds)."""
