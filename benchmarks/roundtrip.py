@@ -121,9 +121,10 @@ def main(argv=None):
         with open(path, "w") as f:
             json.dump(out, f, indent=1)
 
-    print("## Gamma fixed, noise-free: error % (linearized MC sigma %)")
-    print("| set (mu, kappa, g, Gamma) | preset | mu | kappa | g | mean cosine | evaluations | s |")
-    print("|---|---|---|---|---|---|---|---|")
+    if not args.searched_only:
+        print("## Gamma fixed, noise-free: error % (linearized MC sigma %)")
+        print("| set (mu, kappa, g, Gamma) | preset | mu | kappa | g | mean cosine | evaluations | s |")
+        print("|---|---|---|---|---|---|---|---|")
     clean = []
     for truth in sets[:1] if args.searched_only else sets:
         ds = data(truth, args.data_photons)
@@ -151,9 +152,10 @@ def main(argv=None):
                   + " | ".join(pct(row[k]) for k in ("mean_cosine_error", "mu_error", "kappa_error", "g_error"))
                   + f" | {row['wall_s']:.0f} |", flush=True)
 
-    print(f"\n## The paper's noise (7 %, scale within 3 %), {seeds} seeds, Gamma fixed, standard preset: error %")
-    print("| set | | mu | kappa | g | mean cosine |")
-    print("|---|---|---|---|---|---|")
+    if not args.searched_only:
+        print(f"\n## The paper's noise (7 %, scale within 3 %), {seeds} seeds, Gamma fixed, standard preset: error %")
+        print("| set | | mu | kappa | g | mean cosine |")
+        print("|---|---|---|---|---|---|")
     for truth, ds in zip(sets[:1], [] if args.searched_only else clean):
         errs = []
         for seed in range(seeds):

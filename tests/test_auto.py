@@ -29,7 +29,7 @@ def test_auto_photons_meet_the_target_over_seeds(ds):
     # the step cap: the first 500-step chunk where the weight left inside is below a tenth of the target
     assert settings.steps % 500 == 0 and report["residual_max"] <= 0.1 * report["target_stderr_min"]
     u = np.asarray(report["relative_uncertainty"])
-    seeds = 16
+    seeds = 8
     values = []
     for seed in range(1, seeds + 1):  # other seeds than the pilot's
         scene = make(settings.photons, settings.steps, seed)

@@ -52,6 +52,8 @@ print(json.dumps(out))
 """
 
 
+@pytest.mark.skipif(os.environ.get("VSJAX_SLOW") != "1", reason="39 s: run with VSJAX_SLOW=1 (the CI budget; "
+                    "tests/test_cluster.py shares photons across two devices of two processes and checks the same counts)")
 def test_two_devices_give_the_counts_of_one():
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2", "JAX_PLATFORMS": "cpu"}
     data = os.path.join(os.path.dirname(vsjax.__file__), "data", "pmma_virtual.nc")

@@ -263,7 +263,7 @@ def search_gamma(ds, wl, scene_for, start, settings: FitSettings, n, front, back
         grid = (*grid, best - h, best + h)
         best, interval, determined, note = _interval_from_parabola(grid, chi2, points, _pooled_sd(repeats))
     return GammaSearch(best, interval, determined, tuple(grid), tuple(chi2), points, note, _pooled_sd(repeats),
-                       tuple(tuple(r) for r in repeats)), fits
+                       tuple(map(tuple, repeats))), fits
 
 
 def _order(wavelengths: np.ndarray, start_nm: float) -> list[tuple[int, int | None]]:
@@ -376,7 +376,7 @@ def _load_done(out, digest):
     if gs:
         d = json.loads(gs)
         gamma_search = GammaSearch(**{**d, "interval": tuple(d["interval"]), "grid": tuple(d["grid"]), "chi2": tuple(d["chi2"]),
-                                      "repeats": tuple(tuple(r) for r in d.get("repeats", ()))})
+                                      "repeats": tuple(map(tuple, d.get("repeats", ())))})
     return done, gamma_search
 
 
