@@ -5,6 +5,7 @@ factor within +-3 percent per distribution and 7 percent Gaussian scatter)."""
 
 import json
 import math
+import os
 
 import numpy as np
 import pytest
@@ -37,6 +38,8 @@ def test_shipped_dataset_is_valid_and_records_its_making(shipped):
     np.testing.assert_allclose(vsjax.host_index(shipped, 560.0), 1.495, atol=1e-12)
 
 
+@pytest.mark.skipif(os.environ.get("VSJAX_SLOW") != "1",
+                    reason="21 s: run with VSJAX_SLOW=1 (the CI budget; the checks above read the shipped file itself)")
 def test_a_regenerated_slice_matches_up_to_the_recorded_noise(shipped):
     w, inc = 560.0, 10.0
     face = vsjax.Rough(vsjax.Beckmann(make_default.RELIEF_ALPHA))

@@ -211,7 +211,7 @@ def test_profile_repeats_are_independent_streams_of_both_criteria(sphere_data):
 
 
 @pytest.mark.skipif(os.environ.get("VSJAX_SLOW") != "1", reason="31 s: run with VSJAX_SLOW=1 (the CI budget; the README "
-                    "test fits its example back within the reported sigma, the adding-doubling test within 2 percent)")
+                    "test fits its example back within the reported sigma, the adding-doubling test within 4 MC sigma)")
 def test_round_trip_within_the_mc_uncertainty(sphere_data):
     """Gamma fixed at the truth: the fit lands within 4 linearized MC standard
     deviations (model and data noise together) of the generating values."""
