@@ -251,7 +251,7 @@ def search_gamma(ds, wl, scene_for, start, settings: FitSettings, n, front, back
 
     for gamma in grid:
         fit_at(gamma, keeping_mean_cosine(fits[-1], gamma) if fits else dict(start), warm or bool(fits))
-    best, interval, determined, note = _interval_from_parabola(grid, chi2, points, _pooled_sd(repeats))
+    best, interval, determined, note = _interval_from_parabola(grid, chi2, points, noise := _pooled_sd(repeats))
     if determined:
         # two more inner fits, a quarter of the grid step either side of the
         # vertex: the parabola then runs through nearer points, so the coarse
@@ -261,8 +261,8 @@ def search_gamma(ds, wl, scene_for, start, settings: FitSettings, n, front, back
         for x in (best - h, best + h):
             fit_at(x, keeping_mean_cosine(near, x), True)
         grid = (*grid, best - h, best + h)
-        best, interval, determined, note = _interval_from_parabola(grid, chi2, points, _pooled_sd(repeats))
-    return GammaSearch(best, interval, determined, tuple(grid), tuple(chi2), points, note, _pooled_sd(repeats),
+        best, interval, determined, note = _interval_from_parabola(grid, chi2, points, noise := _pooled_sd(repeats))
+    return GammaSearch(best, interval, determined, tuple(grid), tuple(chi2), points, note, noise,
                        tuple(map(tuple, repeats))), fits
 
 
