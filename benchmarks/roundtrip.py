@@ -20,6 +20,12 @@ data's own MC noise is a fraction of the fit's.
 
 Prints the tables and writes benchmarks/results/roundtrip.json
 (`--searched-only`: part 2 alone, into roundtrip_searched.json).
+
+    python benchmarks/roundtrip.py --thin     # all five sets with the h/mu 2 plate (about 45 minutes)
+
+`--thin`: every set with the paper's plates plus one of h/mu 2 (its BTDF shape
+fitted jointly), Gamma fixed at the truth and Gamma searched, standard preset;
+into roundtrip_thin.json.
 """
 
 import argparse
@@ -94,6 +100,42 @@ def searched_gamma(ds, truth, preset):
     )
 
 
+def thin_fixed_gamma(ds, truth, preset):
+    """Gamma fixed, through `fit_dataset` (the user's path: with a plate this
+    thin its BTDF shape joins the fit)."""
+    t0 = time.perf_counter()
+    res = fit_dataset(ds, gamma=truth["gamma"], settings=FIT_PRESETS[preset], central_starts=1)
+    r = res.sel(wavelength_nm=WL)
+    return dict(
+        wall_s=time.perf_counter() - t0, evaluations=int(r["evaluations"]), status=str(r["status"].values),
+        mean_cosine_error=float(r["mean_cosine"]) / mean_cosine(truth["g"], truth["gamma"]) - 1,
+        **{f"{k}_error": float(r[k]) / truth[k] - 1 for k in KEYS},
+        **{f"{k}_sigma_mc": float(r[f"sigma_{k}_mc"]) / truth[k] for k in KEYS},
+    )
+
+
+def thin_rows(args, out, save):
+    print("## Paper plates + h/mu 2, noise-free, standard preset: error % (linearized MC sigma %)")
+    print("| set (mu, kappa, g, Gamma) | Gamma | interval | determined | mean cosine | mu | kappa | g | s |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for truth in SETS:
+        d = data(truth, args.data_photons, thin=True)
+        label = f"{truth['mu']}, {truth['kappa']}, {truth['g']}, {truth['gamma']}"
+        row = dict(truth=truth, **thin_fixed_gamma(d, truth, "standard"))
+        out["fixed"].append(row)
+        save()
+        print(f"| {label} | fixed | | | {pct(row['mean_cosine_error'])} | "
+              + " | ".join(f"{pct(row[f'{k}_error'])} ({100 * row[f'{k}_sigma_mc']:.2f})" for k in KEYS)
+              + f" | {row['wall_s']:.0f} |", flush=True)
+        row = dict(truth=truth, thin_plate=True, **searched_gamma(d, truth, "standard"))
+        out["searched"].append(row)
+        save()
+        lo, hi = row["gamma_interval"]
+        print(f"| {label} | {row['gamma']:.3f} ({pct(row['gamma_error'])}) | [{lo:.2f}, {hi:.2f}] | {row['gamma_determined']} | "
+              + " | ".join(pct(row[k]) for k in ("mean_cosine_error", "mu_error", "kappa_error", "g_error"))
+              + f" | {row['wall_s']:.0f} |", flush=True)
+
+
 def pct(x):
     return f"{100 * x:+.2f}"
 
@@ -105,6 +147,8 @@ def main(argv=None):
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--searched-only", action="store_true",
                     help="only the Gamma-searched rows (about 20 minutes), into results/roundtrip_searched.json")
+    ap.add_argument("--thin", action="store_true",
+                    help="all sets with an h/mu 2 plate, Gamma fixed and searched (about 45 minutes), into results/roundtrip_thin.json")
     args = ap.parse_args(argv)
     sets = SETS[:2] if args.quick else SETS
     presets = ("standard",) if args.quick else ("standard", "precise")
@@ -115,11 +159,17 @@ def main(argv=None):
         presets={p: dataclasses.asdict(FIT_PRESETS[p]) for p in ("standard", "precise")},
         fixed=[], searched=[], noise=[],
     )
-    path = os.path.join(HERE, "results", "roundtrip_searched.json" if args.searched_only else "roundtrip.json")
+    name = "roundtrip_thin.json" if args.thin else "roundtrip_searched.json" if args.searched_only else "roundtrip.json"
+    path = os.path.join(HERE, "results", name)
 
     def save():
         with open(path, "w") as f:
             json.dump(out, f, indent=1)
+
+    if args.thin:
+        thin_rows(args, out, save)
+        print(f"\nwrote {path}")
+        return
 
     if not args.searched_only:
         print("## Gamma fixed, noise-free: error % (linearized MC sigma %)")

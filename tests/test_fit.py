@@ -210,6 +210,47 @@ def test_profile_repeats_are_independent_streams_of_both_criteria(sphere_data):
         assert _repeats(*args) == reps
 
 
+def _fake_search(monkeypatch, profile, noise=0.1, grid=(1.5, 2.0, 2.5, 3.0, 3.5)):
+    """`search_gamma` with the inner fits replaced by a known chi^2 profile
+    (and its repeats by values `noise` apart): the search's own logic alone."""
+    from vsjax import _sweep
+
+    monkeypatch.setattr(_sweep, "fit_wavelength", lambda scene, gamma, cur, settings, warm=False: SimpleNamespace(
+        mu=0.1, kappa=0.01, g=0.7, gamma=gamma, mean_cosine=0.8))
+    monkeypatch.setattr(_sweep, "fit_chi2", lambda scene, fit, photons: (profile(fit.gamma), 20))
+    monkeypatch.setattr(_sweep, "_repeats", lambda scene, fit, *a: [profile(fit.gamma) + d * noise for d in (-1, 0, 1)])
+    scene = SimpleNamespace(shape="a")
+    ds = {"plate": SimpleNamespace(values=np.array(["a"])), "thickness_mm": SimpleNamespace(values=np.array([0.2]))}
+    gs, _ = _sweep.search_gamma(ds, 560.0, lambda g: scene, dict(mu=0.1, kappa=0.01, g=0.7), SMALL, 1.5, None, None, grid)
+    return gs
+
+
+def test_gamma_grid_extends_where_chi2_still_falls_at_its_end(monkeypatch):
+    """A minimum below the grid (Gamma 1.3 on 1.5-3.5, as a thin plate would
+    show it): chi^2 falls towards 1.5 by far more than its noise, so the grid
+    grows to 1.0 and the parabola's vertex is the truth; without the extension
+    the interval reaches the grid's end and Gamma is undetermined.  A fall
+    within the noise does not extend it, and the extension stops at
+    `GAMMA_LIMITS` and after `EXTEND_STEPS` steps."""
+    from vsjax import _sweep
+
+    gs = _fake_search(monkeypatch, lambda g: 40 * (g - 1.3) ** 2 + 30)
+    assert gs.determined and gs.gamma == pytest.approx(1.3, abs=1e-9), gs
+    assert 1.0 in gs.grid and min(gs.grid) == 1.0 and "extended to 1" in gs.note, gs
+    monkeypatch.setattr(_sweep, "EXTEND_STEPS", 0)
+    assert not _fake_search(monkeypatch, lambda g: 40 * (g - 1.3) ** 2 + 30).determined
+    monkeypatch.setattr(_sweep, "EXTEND_STEPS", 2)
+    # towards the high end too
+    gs = _fake_search(monkeypatch, lambda g: 40 * (g - 3.7) ** 2 + 30)
+    assert gs.determined and gs.gamma == pytest.approx(3.7, abs=1e-9) and max(gs.grid) == 4.0, gs
+    # a fall towards the end within the noise: no extension
+    gs = _fake_search(monkeypatch, lambda g: 30 - 0.1 * g, noise=1.0)
+    assert sorted(gs.grid) == [1.5, 2.0, 2.5, 3.0, 3.5] and not gs.determined, gs
+    # far below: two steps (1.0, 0.5, the lower limit), then it stops, undetermined
+    gs = _fake_search(monkeypatch, lambda g: 40 * (g - 0.1) ** 2 + 30)
+    assert min(gs.grid) == _sweep.GAMMA_LIMITS[0] and len(gs.grid) == 7 and not gs.determined, gs
+
+
 @pytest.mark.skipif(os.environ.get("VSJAX_SLOW") != "1", reason="31 s: run with VSJAX_SLOW=1 (the CI budget; the README "
                     "test fits its example back within the reported sigma, the adding-doubling test within 4 MC sigma)")
 def test_round_trip_within_the_mc_uncertainty(sphere_data):

@@ -19,7 +19,9 @@ per wavelength), written to `out` after every wavelength and resumed from it.
    `PROFILE_REPEATS` other streams, their pooled scatter is the noise of one
    value, and the parabola is redrawn with that noise; Gamma counts as
    determined only if nearly all redraws still curve upwards with the vertex
-   inside the grid, and the interval widens by the vertices' spread.  If the
+   inside the grid, and the interval widens by the vertices' spread.  Where
+   chi^2 still falls at an end of the grid (beyond its noise), the grid grows
+   a step that way first (`EXTEND_STEPS`, within `GAMMA_LIMITS`).  If the
    parabola does not open upwards, or the noise could flatten it, or the
    interval reaches the ends of the grid, the data do not pin Gamma: the
    result says so (`gamma_determined = False`, the interval is the whole grid)
@@ -98,6 +100,13 @@ JOINT_MAX_TAU = 6.0
 # 26-62 for an inner fit)
 PROFILE_REPEATS = 3
 PROFILE_STREAM = 2**29
+# where chi^2 still falls at an end of the grid, by more than the profile's
+# noise explains, the minimum lies beyond it (a truth of 1.5 on the default
+# grid): the grid grows by one step that way, at most EXTEND_STEPS times and
+# within GAMMA_LIMITS; otherwise the interval would always reach the end and
+# say "not determined"
+EXTEND_STEPS = 2
+GAMMA_LIMITS = (0.5, 5.0)
 # two fits are the same minimum when their parameters agree this well (relative)
 SAME_MINIMUM = 0.02
 
@@ -208,6 +217,24 @@ def _interval_from_parabola(grid, chi2, dof: int | None = None, noise: float = 0
     return best, (lo, hi), True, note
 
 
+def _beyond_end(grid, chi2, noise: float, limits=GAMMA_LIMITS) -> float | None:
+    """One grid step past the end where chi^2 is lowest, if it falls towards
+    that end by more than 2 sigma of a difference of two noisy values and the
+    step stays within `limits`; otherwise None."""
+    order = np.argsort(np.asarray(grid, float))
+    g, c = np.asarray(grid, float)[order], np.asarray(chi2, float)[order]
+    i = int(np.argmin(c))
+    if g.size < 2 or 0 < i < g.size - 1:
+        return None
+    if i == 0:
+        new, drop = g[0] - (g[1] - g[0]), c[1] - c[0]
+    else:
+        new, drop = g[-1] + (g[-1] - g[-2]), c[-2] - c[-1]
+    if drop <= 2 * math.sqrt(2) * noise or not limits[0] <= new <= limits[1]:
+        return None
+    return float(new)
+
+
 def _repeats(scene, fit, photons, ds, plate, wl, n, settings, front, back) -> list[float]:
     """chi^2 at `fit` on `PROFILE_REPEATS` streams of their own (other keys, the
     same parameters): their scatter is the MC noise of one profile value."""
@@ -251,6 +278,16 @@ def search_gamma(ds, wl, scene_for, start, settings: FitSettings, n, front, back
 
     for gamma in grid:
         fit_at(gamma, keeping_mean_cosine(fits[-1], gamma) if fits else dict(start), warm or bool(fits))
+    grid, extended = tuple(grid), []
+    for _ in range(EXTEND_STEPS):
+        new = _beyond_end(grid, chi2, _pooled_sd(repeats))
+        if new is None:
+            break
+        if progress:
+            progress(f"chi2 still falls at the end of the Gamma grid: one step further, to {new:.3g}")
+        edge = fits[int(np.argmin([abs(x - new) for x in grid]))]
+        fit_at(new, keeping_mean_cosine(edge, new), True)
+        grid, extended = (*grid, new), [*extended, new]
     best, interval, determined, note = _interval_from_parabola(grid, chi2, points, noise := _pooled_sd(repeats))
     if determined:
         # two more inner fits, a quarter of the grid step either side of the
@@ -262,6 +299,8 @@ def search_gamma(ds, wl, scene_for, start, settings: FitSettings, n, front, back
             fit_at(x, keeping_mean_cosine(near, x), True)
         grid = (*grid, best - h, best + h)
         best, interval, determined, note = _interval_from_parabola(grid, chi2, points, noise := _pooled_sd(repeats))
+    if extended:
+        note += f"; the grid was extended to {', '.join(f'{x:.3g}' for x in extended)} (chi^2 still fell at its end)"
     return GammaSearch(best, interval, determined, tuple(grid), tuple(chi2), points, note, noise,
                        tuple(map(tuple, repeats))), fits
 
