@@ -206,3 +206,50 @@ def test_more_plates_pin_the_parameters_better():
                                          Design("three", PLATES, (10.0, 30.0))], settings, data_photons=10_000)
     for k in ("mu", "kappa", "mean_cosine"):
         assert three[k]["width90"] < one[k]["width90"], (k, one[k], three[k])
+
+
+def test_the_thin_plates_btdf_shape_in_the_likelihood(data, emulated):
+    """The thinnest plate (h/mu 2) with its normal-incidence BTDF rings in the
+    likelihood: the emulator carries the ring means too (R and T unchanged:
+    the same walks), within the MC error of walks; the rings' errors are
+    their points' combined (three equal bins a ring here: 7 percent / sqrt 3);
+    the ring term does not see the scale of the rings; and the posterior of
+    Gamma, which the integrals of these plates leave wide, narrows and still
+    holds the truth."""
+    scene, prior, emu, _ = emulated
+    shaped = build_scene(data, 560.0, photons=TINY.photons, steps=TINY.steps, seed=0, precision="float32", shape_plate="a")
+    sh = shaped.shape
+    rings = int(sh.f_E.shape[0])
+    sel = dict(plate="a", wavelength_nm=560.0, incidence_deg=0.0)
+    f = data["BTDF"].sel(sel).values
+    acc = data.attrs["declared_rel_accuracy"]
+    A = np.asarray(sh.ring_weights).reshape(rings, *f.shape)
+    for j in range(rings):
+        t = int(np.flatnonzero(A[j].sum(-1))[0])
+        row = f[t][np.isfinite(f[t])]
+        assert row.size == 3
+        expect = acc * np.sqrt(np.sum(row**2)) / np.sum(row)
+        assert float(sh.rel_mean[j]) == pytest.approx(expect, rel=1e-9), (j, float(sh.rel_mean[j]), expect)
+        assert float(sh.rel[j]) == pytest.approx(acc, rel=1e-9)
+
+    emu_s = build_emulator(shaped, emulator_box(prior, TRUTH), TINY, prior)
+    emu_s, report = validate_emulator(emu_s, shaped, prior, TINY)
+    C2 = 2 * len(scene.labels)
+    assert emu_s.rings == rings and emu_s.coef.shape[-1] == C2 + rings
+    np.testing.assert_allclose(np.asarray(emu_s.coef)[..., :C2], np.asarray(emu.coef), rtol=1e-9, atol=1e-12)
+    assert np.all(np.array(report["per_value"]) < 3 * np.asarray(emu_s.mc_rel)), (report["per_value"], emu_s.mc_rel)
+
+    like = Likelihood.of(shaped, emu_s, TINY.scale_max)
+    x = jnp.asarray(np.stack([to_x(**{k: TRUTH[k] for k in ("mu", "kappa", "g", "gamma")}), to_x(0.12, 0.01, 0.6, 3.0)]))
+    m = emu_s(x)
+    scaled = m.at[:, C2:].multiply(1.7)
+    np.testing.assert_allclose(np.asarray(like(scaled)), np.asarray(like(m)), rtol=1e-9)
+    assert float(like(m)[0]) < float(Likelihood.of(scene, emu, TINY.scale_max)(m[:, :C2])[0])  # the rings add terms
+
+    settings = dataclasses.replace(TINY, walkers=32, chunk=1000, max_steps=2000, target_ess=300)
+    plain = sample(emu, Likelihood.of(scene, emu, 0.03), prior, TRUTH, settings)
+    joint = sample(emu_s, like, prior, TRUTH, settings)
+    assert joint.summary["gamma"]["sd"] < 0.6 * plain.summary["gamma"]["sd"], (joint.summary["gamma"], plain.summary["gamma"])
+    for k in ("mu", "kappa", "g", "gamma"):
+        s = joint.summary[k]
+        assert s["q025"] < TRUTH[k] < s["q975"], (k, s)

@@ -39,6 +39,15 @@ Protocol
   e_model the emulator's discrepancy above (the model's MC error and
   interpolation error, in quadrature).  The paper's angle weights are not used:
   the declared uncertainties say how good each value is.
+  Where the scene has a `Shape` (the thinnest plate's normal-incidence BTDF,
+  `_sampling.sample_dataset(joint_shape=...)`), its ring means join: the
+  emulator carries their logs as further values (one shape walk per kappa
+  node: the walk's histograms are for one kappa), and each ring's relative
+  residual s f_T / f_E - 1 has variance rel_mean^2 + e_model^2, rel_mean the
+  ring mean's standard error from its points' declared uncertainties
+  (independent points), with the scale factor s profiled out (the ring means'
+  level is the integrals' business; the shape is what pins Gamma on a thin
+  plate).
 - `sample(emulator, likelihood, prior, start, settings, checkpoint=...)`: emcee's
   affine-invariant ensemble, `vectorize=True` (all walkers of a step in one
   compiled call), walkers started in a small ball around the point fit, in
@@ -71,7 +80,7 @@ from jax import Array, lax
 from ._devices import check_devices
 from ._files import replace_atomically
 from ._fit import G_MAX
-from ._objective import Scene, model_values, scene_tally
+from ._objective import Scene, model_values, scene_tally, shape_rings
 from ._phase import ghg_mean_cosine
 from ._slab import check_count, check_range
 
@@ -305,25 +314,27 @@ def emulator_box(prior: Prior, start: dict, widths=(2.0, 4.0)) -> tuple[np.ndarr
 
 
 class Emulator(eqx.Module):
-    """R_T, T_T of a scene's C configurations as a Chebyshev series in the
-    similarity coordinates u (`to_u`) over a box: products of total degree
-    `degree` in the walk coordinates (log l_tr, <cos>, Gamma; Gamma left out
-    when fixed) times a series in log mu_a."""
+    """R_T, T_T of a scene's C configurations (and, where the scene has a
+    `Shape`, the ring means of that plate's normal-incidence BTDF) as a
+    Chebyshev series in the similarity coordinates u (`to_u`) over a box:
+    products of total degree `degree` in the walk coordinates (log l_tr,
+    <cos>, Gamma; Gamma left out when fixed) times a series in log mu_a."""
 
     lo: Array  # (4,) box in u
     hi: Array
-    coef: Array  # (M, kappa_degree + 1, 2C): of log R (C), then log T (C)
+    coef: Array  # (M, kappa_degree + 1, V): of log R (C), then log T (C), then log ring means (rings)
     index: tuple = eqx.field(static=True)  # (M, walk dims) exponents, as nested tuples (hashable)
     walk_dims: tuple = eqx.field(static=True)  # which of u[0..2] vary
-    model_error: Array = None  # (2C,) relative, from `validate_emulator`
-    mc_rel: Array = None  # (2C,) RMS relative MC standard error of the walks
+    model_error: Array = None  # (V,) relative, from `validate_emulator`
+    mc_rel: Array = None  # (V,) RMS relative MC standard error of the walks
+    rings: int = eqx.field(static=True, default=0)  # the last `rings` values are the shape's ring means
 
     def inside(self, x: Array) -> Array:
         u = to_u(x)
         return jnp.all((u >= self.lo[None]) & (u <= self.hi[None]), axis=-1)
 
     def __call__(self, x: Array) -> Array:
-        """(W, 4) of x -> (W, 2C): R_T's then T_T's."""
+        """(W, 4) of x -> (W, V): R_T's, T_T's, then the ring means."""
         span = jnp.where(self.hi > self.lo, self.hi - self.lo, 1.0)
         t = jnp.clip(2 * (to_u(x) - self.lo[None]) / span[None] - 1, -1, 1)
         A = _basis(t[:, list(self.walk_dims)], np.array(self.index, int).reshape(-1, len(self.walk_dims)), jnp)
@@ -333,13 +344,25 @@ class Emulator(eqx.Module):
 
 @eqx.filter_jit
 def _walk_values(scene: Scene, pts, kappas, photons):
-    """R, T and their standard errors (P, K, C) at walk points (P, 3) of
-    (log mu, g, Gamma), each at its kappas (P, K), one compiled call."""
+    """Values and their standard errors (P, K, V) at walk points (P, 3) of
+    (log mu, g, Gamma), each at its kappas (P, K), one compiled call: R's and
+    T's of the C configurations, then the shape's ring means (`shape_rings`;
+    their walk is one per kappa, as its histograms are for one kappa)."""
 
     def one(a):
         p, ks = a
-        tally = scene_tally(scene, jnp.exp(p[0]), p[1], p[2], photons)
-        return jax.vmap(lambda k: model_values(scene, tally, k))(ks)
+        mu = jnp.exp(p[0])
+        tally = scene_tally(scene, mu, p[1], p[2], photons)
+
+        def at(k):
+            R, T, Rs, Ts = model_values(scene, tally, k)
+            v, e = [R, T], [Rs, Ts]
+            if scene.shape is not None:
+                f, fs = shape_rings(scene, mu, p[1], p[2], k, photons)
+                v, e = v + [f.astype(R.dtype)], e + [fs.astype(R.dtype)]
+            return jnp.concatenate(v), jnp.concatenate(e)
+
+        return jax.vmap(at)(ks)
 
     return lax.map(one, (pts, kappas))
 
@@ -355,7 +378,8 @@ WALK_BATCH = 16  # walk points per compiled call
 def _digest(scene: Scene, box, settings: SampleSettings) -> str:
     fields = {k: getattr(settings, k) for k in EMULATOR_FIELDS}
     h = hashlib.sha256(json.dumps([fields, [list(x) for x in scene.labels]]).encode())
-    for a in (*box, scene.thickness, scene.R_E, scene.T_E, scene.n, jax.random.key_data(scene.key)):
+    shape = () if scene.shape is None else (scene.shape.thickness, scene.shape.f_E, scene.shape.ring_weights)
+    for a in (*box, scene.thickness, scene.R_E, scene.T_E, scene.n, jax.random.key_data(scene.key), *shape):
         h.update(np.asarray(a).tobytes())
     return h.hexdigest()[:16]
 
@@ -422,10 +446,11 @@ def build_emulator(scene: Scene, box, settings: SampleSettings, prior: Prior, ca
     u = walk_points((lo, hi), prior, settings.points)
     t_k = _lobatto(settings.kappa_nodes)
     log_mu_a = lo[3] + (t_k + 1) / 2 * (hi[3] - lo[3])
-    C = len(scene.labels)
+    rings = 0 if scene.shape is None else int(scene.shape.f_E.shape[0])
+    V = 2 * len(scene.labels) + rings
     P, K = len(u), settings.kappa_nodes
     digest = _digest(scene, (lo, hi), settings)
-    values, rel = np.full((P, K, 2 * C), np.nan), np.full((P, K, 2 * C), np.nan)
+    values, rel = np.full((P, K, V), np.nan), np.full((P, K, V), np.nan)
     if cache and os.path.exists(cache):
         with np.load(cache) as old:
             if str(old["digest"]) == digest:
@@ -436,21 +461,20 @@ def build_emulator(scene: Scene, box, settings: SampleSettings, prior: Prior, ca
         sl = slice(start, min(start + WALK_BATCH, P))
         if np.isfinite(values[sl]).all():
             continue
-        R, T, Rs, Ts = _walk_batch(scene, pts[sl], kappas[sl], settings.photons)
-        values[sl] = np.concatenate([R, T], axis=-1)
-        rel[sl] = np.concatenate([Rs / R, Ts / T], axis=-1)
+        values[sl], err = _walk_batch(scene, pts[sl], kappas[sl], settings.photons)
+        rel[sl] = err / values[sl]
         if cache:
             replace_atomically(cache, lambda tmp: np.savez(tmp, digest=digest, values=values, rel=rel), ".tmp.npz")
         if progress:
             progress(sl.stop, P)
     if not (np.isfinite(values).all() and (values > 0).all()):
-        raise ValueError("the emulator's walks gave a zero or non-finite R or T inside its box; narrow the prior")
+        raise ValueError("the emulator's walks gave a zero or non-finite R, T or BTDF ring inside its box; narrow the prior")
     span = np.where(hi > lo, hi - lo, 1.0)
     t = 2 * (u - lo) / span - 1
     coef = fit_series(t[:, list(walk_dims)], np.broadcast_to(t_k, (P, K)), np.log(values), index, settings.kappa_degree)
     f64 = lambda a: jnp.asarray(a, jnp.float64)
-    return Emulator(lo=f64(lo), hi=f64(hi), coef=f64(coef), index=tuple(map(tuple, index.tolist())), walk_dims=walk_dims, model_error=f64(np.zeros(2 * C)),
-                    mc_rel=f64(np.sqrt(np.mean(rel**2, axis=(0, 1)))))
+    return Emulator(lo=f64(lo), hi=f64(hi), coef=f64(coef), index=tuple(map(tuple, index.tolist())), walk_dims=walk_dims, model_error=f64(np.zeros(V)),
+                    mc_rel=f64(np.sqrt(np.mean(rel**2, axis=(0, 1)))), rings=rings)
 
 
 def check_points(emulator: Emulator, prior: Prior, count: int, seed: int) -> np.ndarray:
@@ -469,8 +493,8 @@ def check_points(emulator: Emulator, prior: Prior, count: int, seed: int) -> np.
 
 def _walk_batch(scene: Scene, pts, kappas, photons: int):
     """`_walk_values` on at most WALK_BATCH points, padded to that many so that
-    every batch (of a K) shares one compilation; (R, T, R_stderr, T_stderr),
-    each (points, K, C) numpy."""
+    every batch (of a K) shares one compilation; (values, standard errors),
+    each (points, K, V) numpy."""
     n = len(pts)
     idx = np.concatenate([np.arange(n), np.full(WALK_BATCH - n, n - 1)])
     out = _walk_values(scene, jnp.asarray(pts[idx]), jnp.asarray(kappas[idx], scene.config.dtype), jnp.asarray(photons, jnp.int32))
@@ -485,8 +509,7 @@ def compare_with_walks(emulator: Emulator, scene: Scene, xs, settings: SampleSet
     for start in range(0, len(xs), WALK_BATCH):
         p = xs[start:start + WALK_BATCH]
         kappas = np.repeat(np.exp(p[:, 3:4]), settings.kappa_nodes, axis=1)
-        R, T, _, _ = _walk_batch(scene, p[:, :3], kappas, settings.photons)
-        direct.append(np.concatenate([R[:, 0], T[:, 0]], axis=-1))
+        direct.append(_walk_batch(scene, p[:, :3], kappas, settings.photons)[0][:, 0])
     emu = np.asarray(emulator(jnp.asarray(xs, emulator.coef.dtype)), float)
     return emu / np.concatenate(direct) - 1
 
@@ -525,22 +548,43 @@ def box_edges_touched(emulator: Emulator, draws_x: np.ndarray, margin: float = 0
 
 
 class Likelihood(eqx.Module):
-    """Relative Gaussian errors of the scene's integral values (module docstring)."""
+    """Relative Gaussian errors of the scene's integral values and, where the
+    emulator has them, of the shape plate's BTDF ring means with their scale
+    factor profiled out (module docstring)."""
 
     E: Array  # (2C,) the data: R_E's then T_E's
     var: Array  # (2C,) relative variance per value
+    f_E: Array = None  # (rings,) measured ring means
+    var_f: Array = None  # (rings,) their relative variance
 
     @classmethod
     def of(cls, scene: Scene, emulator: Emulator, scale_max: float, data_rel=None) -> "Likelihood":
         """`data_rel` overrides the scene's declared relative uncertainties (2C,)."""
         rel = np.asarray(scene.rel_uncertainty if data_rel is None else data_rel, float)
-        var = rel**2 + scale_max**2 / 3 + np.asarray(emulator.model_error, float) ** 2
+        C2 = rel.size
+        err = np.asarray(emulator.model_error, float)
+        var = rel**2 + scale_max**2 / 3 + err[:C2] ** 2
         dt = emulator.coef.dtype
-        return cls(E=jnp.asarray(np.concatenate([scene.R_E, scene.T_E]), dt), var=jnp.asarray(var, dt))
+        shape = {}
+        if emulator.rings:
+            shape = dict(f_E=jnp.asarray(scene.shape.f_E, dt),
+                         var_f=jnp.asarray(np.asarray(scene.shape.rel_mean, float) ** 2 + err[C2:] ** 2, dt))
+        return cls(E=jnp.asarray(np.concatenate([scene.R_E, scene.T_E]), dt), var=jnp.asarray(var, dt), **shape)
 
     def __call__(self, model: Array) -> Array:
-        r = model / self.E[None] - 1
-        return -0.5 * jnp.sum(r * r / self.var[None], axis=-1)
+        C2 = self.E.shape[0]
+        r = model[:, :C2] / self.E[None] - 1
+        out = -0.5 * jnp.sum(r * r / self.var[None], axis=-1)
+        if self.f_E is None:
+            return out
+        # the ring means up to the distribution's scale factor s, at its
+        # weighted least-squares value (a flat prior on s would add a factor
+        # sum(x^2 / v)^(-1/2), which moves by a few percent across a posterior)
+        x = model[:, C2:] / self.f_E[None]
+        w = 1 / self.var_f[None]
+        s = jnp.sum(w * x, axis=-1, keepdims=True) / jnp.sum(w * x * x, axis=-1, keepdims=True)
+        rs = s * x - 1
+        return out - 0.5 * jnp.sum(w * rs * rs, axis=-1)
 
 
 @eqx.filter_jit

@@ -33,7 +33,7 @@ import numpy as np
 
 from ._devices import run_on_devices
 from ._files import replace_atomically, write_text
-from ._objective import PAPER_ANGLES, build_scene
+from ._objective import PAPER_ANGLES, build_scene, shape_unusable
 from ._posterior import (
     CHAIN_FIELDS, NAMES, Likelihood, Prior, SampleSettings, box_edges_touched, build_emulator, compare_with_walks,
     emulator_box, multimodality, sample, validate_emulator,
@@ -87,12 +87,17 @@ def wavelength_entry(post, emu_report: dict, wl: float, wall_s: float) -> dict:
 def sample_dataset(ds, starts: dict, settings: SampleSettings, *, out: str, gamma: float | None = None,
                    prior: dict | None = None, angles=PAPER_ANGLES, plates=None, source="auto", n=None, front=None, back=None,
                    face_specs=("smooth", "smooth"), check_modes: bool = True, redo_unconverged: bool = False,
-                   progress=None, on_stage=None, parallel: int = 1) -> dict:
+                   joint_shape: bool | str = "auto", progress=None, on_stage=None, parallel: int = 1) -> dict:
     """Sample every wavelength of `starts` ({nm: {mu, kappa, g, gamma}}, from a
     point fit) into folder `out` (module docstring).  `gamma` fixes Gamma;
     `prior` overrides bounds of `Prior.around` ({name: (low, high)}).
     `redo_unconverged`: continue the chains of wavelengths that did not
     converge (with this call's budget: `max_steps`, `target_ess`).
+    `joint_shape`: the thinnest plate's normal-incidence BTDF shape joins the
+    likelihood where it was measured: True, False, or "auto" (default) where
+    that plate's h/mu at the start is at most `_sweep.JOINT_MAX_TAU`, as in
+    the fit (on thicker plates the shape barely feels Gamma, and its walks
+    would cost more than they tell).
     `progress(msg)`; `on_stage(wl, stage, done, total)` for progress bars
     (not called with `parallel` > 1); `parallel`: wavelengths at once, one
     JAX device each (module docstring).
@@ -107,12 +112,17 @@ def sample_dataset(ds, starts: dict, settings: SampleSettings, *, out: str, gamm
     if parallel > 1 and settings.devices != 1:
         raise ValueError(f"parallel = {parallel}: each wavelength takes one device; devices = {settings.devices} must be 1")
 
+    from ._sweep import JOINT_MAX_TAU, thinnest_plate
+
+    if joint_shape not in (True, False, "auto"):
+        raise ValueError(f"joint_shape = {joint_shape!r} must be True, False or 'auto'")
     front = Smooth() if front is None else front
     back = Smooth() if back is None else back
     os.makedirs(out, exist_ok=True)
     record = dict(settings={k: getattr(settings, k) for k in CHAIN_FIELDS}, gamma=gamma, prior=prior, angles=[float(a) for a in angles],
                   plates=None if plates is None else [str(p) for p in plates], source=source, n=n,
-                  front=face_specs[0], back=face_specs[1], starts={f"{k:g}": v for k, v in starts.items()}, vsjax_version=__version__)
+                  front=face_specs[0], back=face_specs[1], starts={f"{k:g}": v for k, v in starts.items()}, joint_shape=joint_shape,
+                  vsjax_version=__version__)
     digest = _digest_of(ds, record)
     summary_path = os.path.join(out, "summary.json")
     doc = dict(vsjax_version=__version__, seed=settings.seed, settings_hash=digest, settings=record, wavelengths=[])
@@ -134,6 +144,12 @@ def sample_dataset(ds, starts: dict, settings: SampleSettings, *, out: str, gamm
         else:
             todo.append(wl)
     lock = threading.Lock()  # one writer of summary.json at a time
+    thin = thinnest_plate(ds) if plates is None else min(plates, key=lambda p: float(ds["thickness_mm"].sel(plate=p)))
+
+    def shape_plate(wl, mu):
+        thin_enough = float(ds["thickness_mm"].sel(plate=thin)) / mu <= JOINT_MAX_TAU
+        use = joint_shape is True or (joint_shape == "auto" and thin_enough)
+        return str(thin) if use and shape_unusable(ds, thin, wl) is None else None
 
     def one(wl):
         t0 = time.perf_counter()
@@ -147,7 +163,7 @@ def sample_dataset(ds, starts: dict, settings: SampleSettings, *, out: str, gamm
         pr = Prior(**bounds)
         scene = build_scene(ds, wl, gamma_fixed_hg=gamma == 1.5, angles=angles, plates=plates, source=source, n=n,
                             photons=settings.photons, steps=settings.steps, seed=settings.seed, precision=settings.precision,
-                            front=front, back=back, devices=settings.devices)
+                            front=front, back=back, devices=settings.devices, shape_plate=shape_plate(wl, s["mu"]))
         tag = _tag(wl)
         stage = (lambda st, i, k: on_stage(wl, st, i, k)) if on_stage and parallel == 1 else None
         say = (lambda m: progress(f"{wl:g} nm: {m}")) if progress else None
@@ -156,6 +172,7 @@ def sample_dataset(ds, starts: dict, settings: SampleSettings, *, out: str, gamm
         _predictive(post, emu, scene, settings)
         wall = time.perf_counter() - t0
         entry = wavelength_entry(post, emu_report, wl, wall)
+        entry["shape_plate"] = None if scene.shape is None else scene.shape.plate
         post.idata.posterior.attrs.update(
             vsjax_version=__version__, seed=settings.seed, settings_hash=digest, settings=json.dumps(record),
             summary=json.dumps(entry), emulator=json.dumps(emu_report), wavelength_nm=float(wl),
@@ -230,7 +247,7 @@ def _predictive(post, emu, scene, settings):
     v = np.asarray(emu(jnp.asarray(x[pick], emu.coef.dtype)), float)
     C = len(scene.labels)
     cfg = [f"{a}@{b:g}" for a, b in scene.labels]
-    pred = xr.Dataset({"R_T": (("chain", "draw", "config"), v[None, :, :C]), "T_T": (("chain", "draw", "config"), v[None, :, C:])},
+    pred = xr.Dataset({"R_T": (("chain", "draw", "config"), v[None, :, :C]), "T_T": (("chain", "draw", "config"), v[None, :, C:2 * C])},
                       coords=dict(chain=[0], draw=np.arange(len(pick)), config=cfg))
     obs = xr.Dataset({"R_E": ("config", np.asarray(scene.R_E, float)), "T_E": ("config", np.asarray(scene.T_E, float)),
                       "rel_uncertainty_R": ("config", np.asarray(scene.rel_uncertainty, float)[:C]),

@@ -694,7 +694,7 @@ def _sample_job(args, out):
         fit_args = argparse.Namespace(
             wavelengths=args.wavelengths, gamma=args.gamma, gamma_grid=args.gamma_grid, per_wavelength_gamma=False,
             preset=args.preset, photons=None, steps=None, seed=args.seed, method=None, precision=None, source=args.source,
-            n=args.n, front=args.front, back=args.back, joint_shape="auto", command="sample", parallel=args.parallel)
+            n=args.n, front=args.front, back=args.back, joint_shape=args.joint_shape, command="sample", parallel=args.parallel)
         res = _run_fit(ds, fit_args, os.path.join(out, "fit.nc"), data_path=os.path.abspath(source))
         for k in ("auto_settings", "auto_report"):  # the fit's auto pilot serves the posterior too
             setattr(args, k, getattr(fit_args, k, None))
@@ -740,7 +740,8 @@ def _sample_starts(ds, starts, settings, out, args, rec, faces):
             ds, starts, settings, out=out, gamma=args.gamma, prior=getattr(args, "prior_bounds", None), angles=rec["angles"],
             plates=rec["plates"], source=rec["source"], n=args.n, front=_surface(faces[0], "front"),
             back=_surface(faces[1], "back"), face_specs=faces, check_modes=not args.no_modes,
-            redo_unconverged=args.resume_unconverged, progress=lambda m: print(m, file=sys.stderr), on_stage=on_stage,
+            redo_unconverged=args.resume_unconverged, joint_shape=_JOINT[args.joint_shape],
+            progress=lambda m: print(m, file=sys.stderr), on_stage=on_stage,
             parallel=getattr(args, "parallel", None) or 1)
     except ValueError as err:
         raise UsageError(str(err)) from None
@@ -895,6 +896,8 @@ def build_parser() -> argparse.ArgumentParser:
     smp.add_argument("--source", choices=("auto", "sphere", "goniometer"), default="auto", help="where R_E, T_E come from (raw data)")
     smp.add_argument("--front", default="smooth", help="front face (raw data): smooth, beckmann:A, ggx:A, table:FILE")
     smp.add_argument("--back", default="smooth", help="back face (raw data)")
+    smp.add_argument("--joint-shape", choices=("auto", "on", "off"), default="auto",
+                     help="the thinnest plate's normal-incidence BTDF shape in the likelihood (auto: if its h/mu <= 6)")
     smp.add_argument("--prior", help="override prior bounds: mu=LOW:HIGH,kappa=...,g=...,gamma=... (default: around the fit)")
     smp.add_argument("--preset", choices=("auto", "quick", "standard"), default="standard",
                      help="emulator walks and sampler budget (see README); auto: the emulator's photons and steps from pilot walks on the data")
