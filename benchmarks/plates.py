@@ -6,7 +6,8 @@ The bundled material's truth at 560 nm (mu 0.125 mm, kappa 1.5e-3, g 0.7,
 Gamma 2.4), expected (noise-free) integral R and T at the declared 7 percent
 accuracy with scale factors up to 1.03, for: the paper's three plates at four
 angles; its thinnest plate alone; the three plates at 10 degrees only; the
-three plates and a thin one (0.25 mm, h/mu = 2); the thin plate alone.
+three plates and a thin one (0.25 mm, h/mu = 2), with its normal-incidence
+BTDF shape in the likelihood and without; the thin plate alone (with it).
 Prints the relative 90 percent widths and writes results/plates.json and
 results/plates.png.
 """
@@ -29,6 +30,7 @@ DESIGNS = (
     Design("thinnest paper plate only", {"h1.55": 1.55}),
     Design("3 plates, 10 deg only", PAPER, (10.0,)),
     Design("3 plates + 0.25 mm (h/mu 2)", {**PAPER, "h0.25": 0.25}),
+    Design("3 plates + 0.25 mm, integrals only", {**PAPER, "h0.25": 0.25}, joint_shape=False),
     Design("0.25 mm plate only", {"h0.25": 0.25}),
 )
 
@@ -45,10 +47,11 @@ def main(argv=None):
         json.dump(dict(truth=TRUTH, preset=args.preset, settings=dataclasses.asdict(settings), vsjax_version=vsjax.__version__,
                        designs=rows), f, indent=1)
     plot_designs(rows).savefig(os.path.join(args.out, "plates.png"), dpi=110)
-    print("| design | " + " | ".join(NAMES) + " | status |")
-    print("|---|" + "---|" * (len(NAMES) + 1))
+    print("| design | BTDF shape | " + " | ".join(NAMES) + " | status |")
+    print("|---|---|" + "---|" * (len(NAMES) + 1))
     for r in rows:
-        print(f"| {r['design']} | " + " | ".join(f"{100 * r[k]['relative_width90']:.0f} %" for k in NAMES) + f" | {r['status']} |")
+        print(f"| {r['design']} | {r['shape_plate'] or '-'} | " + " | ".join(f"{100 * r[k]['relative_width90']:.0f} %" for k in NAMES)
+              + f" | {r['status']} |")
 
 
 if __name__ == "__main__":

@@ -43,6 +43,7 @@ def test_sample_from_data_json_exit_status_resume_and_report(capsys, data_file, 
             assert np.isfinite(entry[k][field]), (k, field)
         assert entry[k]["q05"] <= entry[k]["median"] <= entry[k]["q95"]
     assert entry["gamma"]["verdict"] == "fixed" and entry["gamma"]["median"] == 1.5
+    assert entry["shape_plate"] == "a"  # these plates are thin (h/mu 2): the BTDF shape joined the likelihood
     assert os.path.exists(os.path.join(out, "fit.nc")) and os.path.exists(os.path.join(out, "posterior_560nm.nc"))
     # a rerun with the same settings does nothing new; continuing extends the chain
     code, again = _run(capsys, base + ["--max-steps", "200", "--ess", "100000"])
@@ -55,7 +56,7 @@ def test_sample_from_data_json_exit_status_resume_and_report(capsys, data_file, 
     code, rep = _run(capsys, ["report", out, "--json"])
     assert code == 0
     page = open(rep["report"]).read()
-    assert "560 nm" in page and "corner_560nm.png" in page and "Correlations" in page
+    assert "560 nm" in page and "corner_560nm.png" in page and "Correlations" in page and "BTDF shape of plate a" in page
     for name in ("corner_560nm.png", "predictive_560nm.png"):
         assert os.path.getsize(os.path.join(out, name)) > 1000
 

@@ -17,6 +17,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import xarray as xr
 
 import vsjax
 from vsjax._fit import FitSettings, fit_chi2, fit_wavelength, nelder_mead
@@ -220,7 +221,7 @@ def _fake_search(monkeypatch, profile, noise=0.1, grid=(1.5, 2.0, 2.5, 3.0, 3.5)
     monkeypatch.setattr(_sweep, "fit_chi2", lambda scene, fit, photons: (profile(fit.gamma), 20))
     monkeypatch.setattr(_sweep, "_repeats", lambda scene, fit, *a: [profile(fit.gamma) + d * noise for d in (-1, 0, 1)])
     scene = SimpleNamespace(shape="a")
-    ds = {"plate": SimpleNamespace(values=np.array(["a"])), "thickness_mm": SimpleNamespace(values=np.array([0.2]))}
+    ds = xr.Dataset({"thickness_mm": ("plate", [0.2])}, coords={"plate": ["a"]})
     gs, _ = _sweep.search_gamma(ds, 560.0, lambda g: scene, dict(mu=0.1, kappa=0.01, g=0.7), SMALL, 1.5, None, None, grid)
     return gs
 

@@ -10,10 +10,12 @@ parameter, before anyone cuts a sample.  Noise-free data put the posterior
 where a typical noisy one would be, centred on the truth, so one run per
 design suffices.
 
-Limits: the likelihood uses integral R and T only, so a thin plate's BTDF
-shape, which is what pins Gamma (the fit issue's numbers: 31 percent at
-h/mu = 2 against 1-2 percent in R and T), is not yet counted; the widths of
-Gamma here are what the integrals alone allow.
+A design's thinnest plate brings its normal-incidence BTDF shape into the
+likelihood where it is optically thin (`joint_shape`, as in `vsjax sample`):
+that shape, not R and T, is what pins Gamma (the fit issue's numbers: 31
+percent at h/mu = 2 against 1-2 percent in R and T).  The expected BTDF comes
+from a coarse goniometer (every 10 degrees in theta, three azimuths), so its
+ring means are those of three bins each.
 """
 
 from __future__ import annotations
@@ -39,12 +41,14 @@ class Design:
     name: str
     plates: dict
     angles: tuple = (10.0, 20.0, 30.0, 45.0)
+    joint_shape: bool | str = "auto"  # the thinnest plate's BTDF shape in the likelihood (`_sweep.shape_plate_for`)
 
 
 def compare_designs(truth: dict, designs, settings: SampleSettings, *, n: float = 1.495, data_photons: int = 50_000,
                     wavelength_nm: float = 560.0, declared_rel_accuracy: float = 0.07, progress=None) -> list[dict]:
     """One row per design: the posterior median, 90 percent width and its ratio
     to the truth per parameter, the status, the wall time (module docstring)."""
+    from ._sweep import shape_plate_for
     from ._synth import synthesize
 
     rows = []
@@ -56,10 +60,12 @@ def compare_designs(truth: dict, designs, settings: SampleSettings, *, n: float 
                         photons=data_photons, steps=settings.steps, seed=settings.seed + 101, precision=settings.precision,
                         declared_rel_accuracy=declared_rel_accuracy)
         scene = build_scene(ds, wavelength_nm, angles=angles, photons=settings.photons, steps=settings.steps,
-                            seed=settings.seed, precision=settings.precision)
+                            seed=settings.seed, precision=settings.precision,
+                            shape_plate=shape_plate_for(ds, wavelength_nm, truth["mu"], d.joint_shape))
         prior = Prior.around(truth["mu"], truth["kappa"], truth["g"])
         post, _, report = sample_wavelength(scene, prior, truth, settings, tag=d.name, check_modes=False)
         row = dict(design=d.name, plates=dict(d.plates), angles=list(angles), status=post.status,
+                   shape_plate=None if scene.shape is None else scene.shape.plate,
                    emulator_rms=report["rms"], wall_s=time.perf_counter() - t0)
         for k in NAMES:
             s = post.summary[k]
@@ -85,5 +91,5 @@ def plot_designs(rows):
     ax.set_ylabel("90 % interval / median (%)")
     ax.set_yscale("log")
     ax.legend(fontsize="x-small")
-    ax.set_title("what the plates buy: posterior widths from expected (noise-free) integral R and T")
+    ax.set_title("what the plates buy: posterior widths from expected (noise-free) data")
     return fig

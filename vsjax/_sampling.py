@@ -33,7 +33,7 @@ import numpy as np
 
 from ._devices import run_on_devices
 from ._files import replace_atomically, write_text
-from ._objective import PAPER_ANGLES, build_scene, shape_unusable
+from ._objective import PAPER_ANGLES, build_scene
 from ._posterior import (
     CHAIN_FIELDS, NAMES, Likelihood, Prior, SampleSettings, box_edges_touched, build_emulator, compare_with_walks,
     emulator_box, multimodality, sample, validate_emulator,
@@ -112,7 +112,7 @@ def sample_dataset(ds, starts: dict, settings: SampleSettings, *, out: str, gamm
     if parallel > 1 and settings.devices != 1:
         raise ValueError(f"parallel = {parallel}: each wavelength takes one device; devices = {settings.devices} must be 1")
 
-    from ._sweep import JOINT_MAX_TAU, thinnest_plate
+    from ._sweep import shape_plate_for
 
     if joint_shape not in (True, False, "auto"):
         raise ValueError(f"joint_shape = {joint_shape!r} must be True, False or 'auto'")
@@ -144,12 +144,6 @@ def sample_dataset(ds, starts: dict, settings: SampleSettings, *, out: str, gamm
         else:
             todo.append(wl)
     lock = threading.Lock()  # one writer of summary.json at a time
-    thin = thinnest_plate(ds) if plates is None else min(plates, key=lambda p: float(ds["thickness_mm"].sel(plate=p)))
-
-    def shape_plate(wl, mu):
-        thin_enough = float(ds["thickness_mm"].sel(plate=thin)) / mu <= JOINT_MAX_TAU
-        use = joint_shape is True or (joint_shape == "auto" and thin_enough)
-        return str(thin) if use and shape_unusable(ds, thin, wl) is None else None
 
     def one(wl):
         t0 = time.perf_counter()
@@ -163,7 +157,7 @@ def sample_dataset(ds, starts: dict, settings: SampleSettings, *, out: str, gamm
         pr = Prior(**bounds)
         scene = build_scene(ds, wl, gamma_fixed_hg=gamma == 1.5, angles=angles, plates=plates, source=source, n=n,
                             photons=settings.photons, steps=settings.steps, seed=settings.seed, precision=settings.precision,
-                            front=front, back=back, devices=settings.devices, shape_plate=shape_plate(wl, s["mu"]))
+                            front=front, back=back, devices=settings.devices, shape_plate=shape_plate_for(ds, wl, s["mu"], joint_shape, plates))
         tag = _tag(wl)
         stage = (lambda st, i, k: on_stage(wl, st, i, k)) if on_stage and parallel == 1 else None
         say = (lambda m: progress(f"{wl:g} nm: {m}")) if progress else None

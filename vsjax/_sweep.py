@@ -124,8 +124,22 @@ class GammaSearch:
     repeats: tuple = ()  # per grid value: chi^2 at its fit on PROFILE_REPEATS other streams
 
 
-def thinnest_plate(ds) -> str:
-    return str(ds["plate"].values[int(np.argmin(ds["thickness_mm"].values))])
+def thinnest_plate(ds, plates=None) -> str:
+    """The thinnest of `plates` (default: all of the dataset's)."""
+    plates = [str(p) for p in (ds["plate"].values if plates is None else plates)]
+    return min(plates, key=lambda p: float(ds["thickness_mm"].sel(plate=p)))
+
+
+def shape_plate_for(ds, wl: float, mu: float, joint_shape: bool | str = "auto", plates=None) -> str | None:
+    """The plate whose normal-incidence BTDF shape joins a fit or posterior
+    at wavelength `wl`, or None: the thinnest, if its BTDF was measured there
+    and `joint_shape` is True, or "auto" and its h/mu at `mu` is at most
+    `JOINT_MAX_TAU`."""
+    if joint_shape not in (True, False, "auto"):
+        raise ValueError(f"joint_shape = {joint_shape!r} must be True, False or 'auto'")
+    thin = thinnest_plate(ds, plates)
+    use = joint_shape is True or (joint_shape == "auto" and float(ds["thickness_mm"].sel(plate=thin)) / mu <= JOINT_MAX_TAU)
+    return thin if use and shape_unusable(ds, thin, wl) is None else None
 
 
 def btdf_chi2(ds, plate, wl, fit: PointFit, n, settings: FitSettings, front, back) -> tuple[float, int]:

@@ -800,7 +800,8 @@ def _add_fit_options(p, preset_default: str, wavelengths=None, gamma_grid="1.5,2
     p.add_argument("--wavelengths", default=wavelengths, help="subset: LOW:HIGH:STEP or a comma-separated list (nm)")
     p.add_argument("--source", choices=("auto", "sphere", "goniometer"), default="auto", help="where R_E, T_E come from")
     p.add_argument("--joint-shape", choices=("auto", "on", "off"), default="auto",
-                   help="fit the thinnest plate's normal-incidence BTDF shape with the integrals (auto: in the Gamma search, elsewhere if h/mu <= 6)")
+                   help="fit the thinnest plate's normal-incidence BTDF shape with the integrals (auto: in the Gamma search, "
+                        "elsewhere if h/mu <= 6); in demo also in the posterior's likelihood")
     p.add_argument("--front", default=face, help="front face of every plate: smooth, beckmann:A, ggx:A, table:FILE")
     p.add_argument("--back", default=face, help="back face of every plate")
     p.add_argument("--preset", choices=sorted(presets or [*FIT_PRESETS, "auto"]), default=preset_default,

@@ -206,6 +206,9 @@ def write_report(result: str, out: str | None = None) -> str:
             f"<h2>{wl:g} nm</h2><p{cls}>{html.escape(entry['status'])}: {entry['steps']} steps per walker, the first "
             f"{entry['discard']} left out, acceptance {entry['acceptance']:.2f}.</p>",
             f"<p>Multimodality: {html.escape(mm.get('verdict', 'not checked'))}.</p>",
+            "<p>Data in the likelihood: integral R and T" + (
+                f", and the normal-incidence BTDF shape of plate {html.escape(str(entry['shape_plate']))} (ring means, scale "
+                "factor profiled out)" if entry.get("shape_plate") else " only") + ".</p>",
             f"<p>Emulator against walks at {emu['points']} points of its box: RMS {emu['rms']:.3f}, max {emu['max']:.3f} relative; "
             f"at {emu['at_posterior']['points']} posterior draws: RMS {emu['at_posterior']['rms']:.3f}.</p>",
             _table(rows, ["parameter", "median", "68 %", "90 %", "prior", "R-hat", "ESS", "tau", "verdict"]),
