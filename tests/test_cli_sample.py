@@ -57,6 +57,10 @@ def test_sample_from_data_json_exit_status_resume_and_report(capsys, data_file, 
     assert code == 0
     page = open(rep["report"]).read()
     assert "560 nm" in page and "corner_560nm.png" in page and "Correlations" in page and "BTDF shape of plate a" in page
+    import arviz as az
+
+    pp = az.from_netcdf(os.path.join(out, "posterior_560nm.nc"), engine="h5netcdf").posterior_predictive
+    assert pp["BTDF_rings"].shape[-1] == pp["theta_deg"].size > 3 and np.all(pp["BTDF_rings"].values > 0)
     for name in ("corner_560nm.png", "predictive_560nm.png"):
         assert os.path.getsize(os.path.join(out, name)) > 1000
 

@@ -246,6 +246,23 @@ def _predictive(post, emu, scene, settings):
     obs = xr.Dataset({"R_E": ("config", np.asarray(scene.R_E, float)), "T_E": ("config", np.asarray(scene.T_E, float)),
                       "rel_uncertainty_R": ("config", np.asarray(scene.rel_uncertainty, float)[:C]),
                       "rel_uncertainty_T": ("config", np.asarray(scene.rel_uncertainty, float)[C:])}, coords=dict(config=cfg))
+    if emu.rings:
+        # the shape plate's ring means, each draw scaled to the data by the
+        # likelihood's profiled scale factor: the shape is what it compares
+        sh = scene.shape
+        f = v[:, 2 * C:]
+        w = 1 / (np.asarray(sh.rel_mean, float) ** 2 + np.asarray(emu.model_error, float)[2 * C:] ** 2)
+        x = f / np.asarray(sh.f_E, float)
+        f = f * (np.sum(w * x, axis=1, keepdims=True) / np.sum(w * x * x, axis=1, keepdims=True))
+        edges = np.asarray(sh.config.grid.theta_edges, float)
+        n_phi = len(sh.config.grid.phi_edges) - 1
+        t = [int(np.flatnonzero(row)[0]) // n_phi for row in np.asarray(sh.ring_weights)]
+        theta = 0.5 * (edges[t] + edges[np.add(t, 1)])
+        pred["BTDF_rings"] = (("chain", "draw", "theta_deg"), f[None])
+        obs = obs.assign(BTDF_rings_E=("theta_deg", np.asarray(sh.f_E, float)),
+                         rel_uncertainty_rings=("theta_deg", np.asarray(sh.rel_mean, float)))
+        pred, obs = (d.assign_coords(theta_deg=theta) for d in (pred, obs))
+        obs.attrs["shape_plate"] = sh.plate
     post.idata.add_groups(posterior_predictive=pred, observed_data=obs)
 
 

@@ -69,11 +69,15 @@ def plot_corner(idata, bins: int = 30) -> Figure:
 
 
 def plot_predictive(idata) -> Figure:
+    """Integral R and T per configuration (and, where they were in the
+    likelihood, the shape plate's normal-incidence BTDF rings) against the
+    model at posterior draws."""
     pp, obs = idata.posterior_predictive, idata.observed_data
     cfg = [str(c) for c in obs["config"].values]
     x = np.arange(len(cfg))
-    fig = Figure(figsize=(max(6.0, 0.55 * len(cfg) + 2), 6.0), layout="constrained")
-    axes = fig.subplots(2, 1, sharex=True)
+    rings = "BTDF_rings" in pp
+    fig = Figure(figsize=(max(6.0, 0.55 * len(cfg) + 2), 9.0 if rings else 6.0), layout="constrained")
+    axes = fig.subplots(3 if rings else 2, 1)
     for ax, q in zip(axes, ("R", "T")):
         draws = pp[f"{q}_T"].values.reshape(-1, len(cfg))
         lo, med, hi = np.quantile(draws, [0.05, 0.5, 0.95], axis=0)
@@ -83,10 +87,23 @@ def plot_predictive(idata) -> Figure:
         ax.plot(x, med, drawstyle="steps-mid", color="C0", label="median")
         ax.errorbar(x, E, yerr=err, fmt="o", color="k", markersize=4, capsize=2, label="measured (declared 1 sigma)")
         ax.set_ylabel(q)
+        ax.set_xticks(x, cfg if q == "T" else [], rotation=60, fontsize="small")
         ax.legend(fontsize="x-small")
-    axes[1].set_xticks(x, cfg, rotation=60, fontsize="small")
     axes[1].set_xlabel("plate @ incidence (degrees)")
-    fig.suptitle("integral R and T: measured against the model at posterior draws (no noise added)")
+    fig.suptitle("measured against the model at posterior draws (no noise added)")
+    if rings:
+        ax = axes[2]
+        theta = pp["theta_deg"].values
+        lo, med, hi = np.quantile(pp["BTDF_rings"].values.reshape(-1, theta.size), [0.05, 0.5, 0.95], axis=0)
+        E = obs["BTDF_rings_E"].values
+        ax.fill_between(theta, lo, hi, color="C1", alpha=0.3, label="model at posterior draws, 5-95 % (scale factor profiled)")
+        ax.plot(theta, med, color="C1", label="median")
+        ax.errorbar(theta, E, yerr=E * obs["rel_uncertainty_rings"].values, fmt="o", color="k", markersize=4, capsize=2,
+                    label="measured ring means (1 sigma)")
+        ax.set_yscale("log")
+        ax.set_xlabel("exit polar angle (degrees)")
+        ax.set_ylabel(f"normal-incidence BTDF, plate {obs.attrs.get('shape_plate', '')} (1/sr)")
+        ax.legend(fontsize="x-small")
     return fig
 
 

@@ -86,3 +86,22 @@ one, three = rows
 for k in ("mu", "kappa", "mean_cosine"):
     assert three[k]["width90"] < one[k]["width90"], k
 plot_designs(rows)
+
+# %% [markdown]
+# ## What the thin plate's BTDF shape buys
+#
+# With Gamma sampled too, the integrals of these two plates barely pin it: at a
+# fixed mean cosine, Gamma moves R and T by a percent or two.  The 0.2 mm plate
+# (h/mu 2) is thin enough for its normal-incidence BTDF shape to feel Gamma,
+# and `vsjax sample` puts that shape into the likelihood by default there
+# (`--joint-shape auto`).  The same designs, without the shape and with it:
+
+# %%
+designs = [Design("integrals only", PLATES, joint_shape=False), Design("integrals + BTDF shape of the 0.2 mm plate", PLATES)]
+rows = compare_designs(dict(TRUTH, gamma=2.0), designs, small, data_photons=10_000)
+for r in rows:
+    print(r["design"], {k: f"{100 * r[k]['relative_width90']:.0f} %" for k in ("mu", "g", "gamma", "mean_cosine")})
+plain, shaped = rows
+assert plain["shape_plate"] is None and shaped["shape_plate"] == "a"
+assert shaped["gamma"]["width90"] < 0.7 * plain["gamma"]["width90"]
+plot_designs(rows)
