@@ -96,7 +96,7 @@ def main(argv=None):
     if os.path.exists(path):
         with open(path) as f:
             old = json.load(f)
-        if all(old.get(k) == doc[k] for k in ("settings", "prior", "joint_shape")):
+        if all(old.get(k) == doc[k] for k in ("settings", "prior", "joint_shape", "data_photons")):
             doc = old
     done = {s["sample"] for s in doc["samples"]}
     for i in range(args.samples):

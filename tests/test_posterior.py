@@ -215,7 +215,8 @@ def test_the_thin_plates_btdf_shape_in_the_likelihood(data, emulated):
     their points' combined (three equal bins a ring here: 7 percent / sqrt 3);
     the ring term does not see the scale of the rings; and the posterior of
     Gamma, which the integrals of these plates leave wide, narrows and still
-    holds the truth."""
+    holds the truth (measured: its sd 0.26 against 0.44; the bound, 0.75 of
+    it, leaves four times the sampling error of two sds at an ESS of 300)."""
     scene, prior, emu, _ = emulated
     shaped = build_scene(data, 560.0, photons=TINY.photons, steps=TINY.steps, seed=0, precision="float32", shape_plate="a")
     sh = shaped.shape
@@ -249,7 +250,7 @@ def test_the_thin_plates_btdf_shape_in_the_likelihood(data, emulated):
     settings = dataclasses.replace(TINY, walkers=32, chunk=1000, max_steps=2000, target_ess=300)
     plain = sample(emu, Likelihood.of(scene, emu, 0.03), prior, TRUTH, settings)
     joint = sample(emu_s, like, prior, TRUTH, settings)
-    assert joint.summary["gamma"]["sd"] < 0.6 * plain.summary["gamma"]["sd"], (joint.summary["gamma"], plain.summary["gamma"])
+    assert joint.summary["gamma"]["sd"] < 0.75 * plain.summary["gamma"]["sd"], (joint.summary["gamma"], plain.summary["gamma"])
     for k in ("mu", "kappa", "g", "gamma"):
         s = joint.summary[k]
         assert s["q025"] < TRUTH[k] < s["q975"], (k, s)

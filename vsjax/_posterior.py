@@ -32,18 +32,23 @@ Protocol
   the MC error of the check walks, so it over-counts the emulator's error by
   at most the MC error.
 - `Likelihood`: relative Gaussian errors, model / data - 1, with variance per
-  value  rel^2 + scale_max^2 / 3 + e_model^2:  rel the dataset's declared
+  value  rel^2 + scale_max^2 / 3 + e_model^2 + e_mc^2:  rel the dataset's declared
   relative uncertainty of that value; the paper's per-distribution scale factor
   (uniform in [1 - s, 1 + s], one per integral value as `_synth.Noise` draws it)
   marginalised in the Gaussian approximation, which adds its variance s^2/3;
-  e_model the emulator's discrepancy above (the model's MC error and
-  interpolation error, in quadrature).  The paper's angle weights are not used:
+  e_model the emulator's discrepancy above (its interpolation error and the
+  part of the MC error the check walks do not share), e_mc the walks' RMS
+  relative MC standard error (common random numbers: the check walks share
+  the node walks' key, so the discrepancy misses the error common to both;
+  measured: with the BTDF rings, whose MC error is 1-3 percent against a
+  ring's 4, leaving it out made the 90 percent intervals hold the truth for
+  73-83 percent of 30 virtual samples).  The paper's angle weights are not used:
   the declared uncertainties say how good each value is.
   Where the scene has a `Shape` (the thinnest plate's normal-incidence BTDF,
   `_sampling.sample_dataset(joint_shape=...)`), its ring means join: the
   emulator carries their logs as further values (one shape walk per kappa
   node: the walk's histograms are for one kappa), and each ring's relative
-  residual s f_T / f_E - 1 has variance rel_mean^2 + e_model^2, rel_mean the
+  residual s f_T / f_E - 1 has variance rel_mean^2 + e_model^2 + e_mc^2, rel_mean the
   ring mean's standard error from its points' declared uncertainties
   (independent points), with the scale factor s profiled out (the ring means'
   level is the integrals' business; the shape is what pins Gamma on a thin
@@ -562,13 +567,16 @@ class Likelihood(eqx.Module):
         """`data_rel` overrides the scene's declared relative uncertainties (2C,)."""
         rel = np.asarray(scene.rel_uncertainty if data_rel is None else data_rel, float)
         C2 = rel.size
-        err = np.asarray(emulator.model_error, float)
-        var = rel**2 + scale_max**2 / 3 + err[:C2] ** 2
+        # the walks' own MC error counts apart from the emulator's discrepancy:
+        # the check walks share the node walks' key (common random numbers),
+        # so the discrepancy cannot see the error common to both
+        err2 = np.asarray(emulator.model_error, float) ** 2 + np.asarray(emulator.mc_rel, float) ** 2
+        var = rel**2 + scale_max**2 / 3 + err2[:C2]
         dt = emulator.coef.dtype
         shape = {}
         if emulator.rings:
             shape = dict(f_E=jnp.asarray(scene.shape.f_E, dt),
-                         var_f=jnp.asarray(np.asarray(scene.shape.rel_mean, float) ** 2 + err[C2:] ** 2, dt))
+                         var_f=jnp.asarray(np.asarray(scene.shape.rel_mean, float) ** 2 + err2[C2:], dt))
         return cls(E=jnp.asarray(np.concatenate([scene.R_E, scene.T_E]), dt), var=jnp.asarray(var, dt), **shape)
 
     def __call__(self, model: Array) -> Array:
