@@ -151,17 +151,6 @@ def test_tenfold_less_noise_tenfold_narrower_posterior(emulated):
         assert s["q05"] < TRUTH[k] < s["q95"], (k, s)
 
 
-def test_posterior_holds_the_truth_of_a_noisy_virtual_sample(emulated):
-    scene, prior, emu, _ = emulated
-    like = Likelihood.of(scene, emu, 0.03)
-    settings = dataclasses.replace(TINY, walkers=32, chunk=1000, max_steps=2000, target_ess=300)
-    post = sample(emu, like, prior, TRUTH, settings)
-    for k in ("mu", "kappa", "g", "gamma"):
-        s = post.summary[k]
-        assert s["q025"] < TRUTH[k] < s["q975"], (k, s)
-    assert json.dumps(post.correlation)  # serialisable
-
-
 def test_emulator_box_walk_points_and_edges():
     prior = Prior(mu=(0.05, 0.5), kappa=(1e-4, 1e-2), g=(0.0, 0.97), gamma=(1.0, 4.0))
     start = dict(mu=0.15, kappa=1e-3, g=0.7, gamma=2.0)
@@ -213,10 +202,11 @@ def test_the_thin_plates_btdf_shape_in_the_likelihood(data, emulated):
     likelihood: the emulator carries the ring means too (R and T unchanged:
     the same walks), within the MC error of walks; the rings' errors are
     their points' combined (three equal bins a ring here: 7 percent / sqrt 3);
-    the ring term does not see the scale of the rings; and the posterior of
-    Gamma, which the integrals of these plates leave wide, narrows and still
-    holds the truth (measured: its sd 0.26 against 0.44; the bound, 0.75 of
-    it, leaves four times the sampling error of two sds at an ESS of 300)."""
+    the ring term does not see the scale of the rings; the posteriors with
+    and without the rings hold the truth of this noisy virtual sample; and
+    that of Gamma, which the integrals of these plates leave wide, narrows
+    with them (measured: sd 0.26 against 0.44; the bound, 0.75 of it, leaves
+    four times the sampling error of two sds at an ESS of 300)."""
     scene, prior, emu, _ = emulated
     shaped = build_scene(data, 560.0, photons=TINY.photons, steps=TINY.steps, seed=0, precision="float32", shape_plate="a")
     sh = shaped.shape
@@ -251,6 +241,8 @@ def test_the_thin_plates_btdf_shape_in_the_likelihood(data, emulated):
     plain = sample(emu, Likelihood.of(scene, emu, 0.03), prior, TRUTH, settings)
     joint = sample(emu_s, like, prior, TRUTH, settings)
     assert joint.summary["gamma"]["sd"] < 0.75 * plain.summary["gamma"]["sd"], (joint.summary["gamma"], plain.summary["gamma"])
-    for k in ("mu", "kappa", "g", "gamma"):
-        s = joint.summary[k]
-        assert s["q025"] < TRUTH[k] < s["q975"], (k, s)
+    for post in (plain, joint):  # both hold the truth of this noisy virtual sample
+        for k in ("mu", "kappa", "g", "gamma"):
+            s = post.summary[k]
+            assert s["q025"] < TRUTH[k] < s["q975"], (k, s)
+    assert json.dumps(plain.correlation)  # serialisable
