@@ -122,7 +122,7 @@ def test_shape_rings_are_the_forward_btdf_ring_means(sphere_data):
     gon = goniometer_for(sphere_data)
     e = vsjax.forward(0.2, 1.495, mu, kappa, g, 1.5, 0.0, photons=SHAPE_PHOTONS * 500, steps=400, precision="float32",
                       grid=gon.grid(), stream=SHAPE_STREAM)
-    A, delta, f_E, _, _ = normal_btdf_rings(sphere_data, "a", 560.0, gon)
+    A, delta, f_E, _ = normal_btdf_rings(sphere_data, "a", 560.0, gon)
     np.testing.assert_allclose(np.asarray(f), A @ np.asarray(e.btdf, float).ravel() + delta * float(e.T_direct), rtol=1e-5)
     np.testing.assert_allclose(np.asarray(scene.shape.f_E), f_E)
     assert np.all(np.asarray(err) > 0) and f_E.size >= 3

@@ -200,13 +200,14 @@ def test_more_plates_pin_the_parameters_better():
 def test_the_thin_plates_btdf_shape_in_the_likelihood(data, emulated):
     """The thinnest plate (h/mu 2) with its normal-incidence BTDF rings in the
     likelihood: the emulator carries the ring means too (R and T unchanged:
-    the same walks), within the MC error of walks; the rings' errors are
-    their points' combined (three equal bins a ring here: 7 percent / sqrt 3);
+    the same walks), within the MC error of walks; a ring is its bins' mean
+    and as uncertain as one of them (azimuth-averaged at normal incidence);
     the ring term does not see the scale of the rings; the posteriors with
     and without the rings hold the truth of this noisy virtual sample; and
     that of Gamma, which the integrals of these plates leave wide, narrows
-    with them (measured: sd 0.26 against 0.44; the bound, 0.75 of it, leaves
-    four times the sampling error of two sds at an ESS of 300)."""
+    with them (measured: sd 0.33 against 0.44, with the rings' 7 percent; the
+    bound, 0.85 of it, lies 2.5 sampling errors of the ratio (0.04 at these
+    ESS, above the measured 0.76)."""
     scene, prior, emu, _ = emulated
     shaped = build_scene(data, 560.0, photons=TINY.photons, steps=TINY.steps, seed=0, precision="float32", shape_plate="a")
     sh = shaped.shape
@@ -218,9 +219,8 @@ def test_the_thin_plates_btdf_shape_in_the_likelihood(data, emulated):
     for j in range(rings):
         t = int(np.flatnonzero(A[j].sum(-1))[0])
         row = f[t][np.isfinite(f[t])]
-        assert row.size == 3
-        expect = acc * np.sqrt(np.sum(row**2)) / np.sum(row)
-        assert float(sh.rel_mean[j]) == pytest.approx(expect, rel=1e-9), (j, float(sh.rel_mean[j]), expect)
+        assert row.size == 3 and float(sh.f_E[j]) == pytest.approx(row.mean(), rel=1e-9)
+        # azimuth-averaged: the ring is one value, as uncertain as its points
         assert float(sh.rel[j]) == pytest.approx(acc, rel=1e-9)
 
     emu_s = build_emulator(shaped, emulator_box(prior, TRUTH), TINY, prior)
@@ -240,7 +240,7 @@ def test_the_thin_plates_btdf_shape_in_the_likelihood(data, emulated):
     settings = dataclasses.replace(TINY, walkers=32, chunk=1000, max_steps=2000, target_ess=300)
     plain = sample(emu, Likelihood.of(scene, emu, 0.03), prior, TRUTH, settings)
     joint = sample(emu_s, like, prior, TRUTH, settings)
-    assert joint.summary["gamma"]["sd"] < 0.75 * plain.summary["gamma"]["sd"], (joint.summary["gamma"], plain.summary["gamma"])
+    assert joint.summary["gamma"]["sd"] < 0.85 * plain.summary["gamma"]["sd"], (joint.summary["gamma"], plain.summary["gamma"])
     for post in (plain, joint):  # both hold the truth of this noisy virtual sample
         for k in ("mu", "kappa", "g", "gamma"):
             s = post.summary[k]

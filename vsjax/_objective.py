@@ -115,8 +115,7 @@ class Shape(eqx.Module):
     ring_weights: Array  # (rings, n_theta * n_phi): measured bins' projected solid angle, rows summing to 1
     delta: Array  # (rings,): per unit T_direct, the direct beam's share of each ring mean
     f_E: Array  # (rings,) measured ring means
-    rel: Array  # (rings,) their points' mean relative uncertainty (the fit's chi^2: conservative)
-    rel_mean: Array  # (rings,) the relative standard error of each ring mean if its points' errors are independent
+    rel: Array  # (rings,) their relative uncertainty (a ring's points are one azimuth-averaged value, design.md)
     weight: float = eqx.field(static=True)  # of each ring's residual, as w of an integral
     plate: str = eqx.field(static=True)
 
@@ -337,10 +336,10 @@ def normal_btdf_rings(ds, plate, wavelength_nm: float, gon: Goniometer):
     that hold data and that the instrument measures: (A, delta, f_E, rel) with
     A (rings, n_theta * n_phi) the averaging weights (projected solid angle),
     delta the direct beam's share per unit T_direct (spread over its polar cap,
-    as `synthesize` puts it), f_E and rel the rings' values and their points'
-    mean relative uncertainty, and rel_mean the relative standard error of each
-    ring mean if its points' errors are independent (the likelihood's: a ring
-    of k equal points is k^-1/2 as uncertain as one point)."""
+    as `synthesize` puts it), f_E and rel the rings' values and relative
+    uncertainties (at normal incidence the distribution is azimuth-averaged,
+    design.md: a ring's points are copies of one value, not independent
+    measurements, so the ring is as uncertain as its points)."""
     sel = dict(plate=plate, wavelength_nm=float(wavelength_nm), incidence_deg=0.0)
     f = np.asarray(ds["BTDF"].sel(sel).values, float)
     acc = float(ds.attrs.get("declared_rel_accuracy", 0.07))
@@ -360,9 +359,7 @@ def normal_btdf_rings(ds, plate, wavelength_nm: float, gon: Goniometer):
         A[j, t * nphi:(t + 1) * nphi] = w[t] / w[t].sum()
         if t == it:
             delta[j] = 1 / omega[it].sum()
-    f_E = A @ np.where(mask, f, 0.0).ravel()
-    sd = np.where(mask, rel * f, 0.0).ravel()
-    return A, delta, f_E, A @ np.where(mask, rel, 0.0).ravel(), np.sqrt((A * A) @ (sd * sd)) / f_E
+    return A, delta, A @ np.where(mask, f, 0.0).ravel(), A @ np.where(mask, rel, 0.0).ravel()
 
 
 def shape_unusable(ds, plate, wavelength_nm: float) -> str | None:
@@ -372,7 +369,7 @@ def shape_unusable(ds, plate, wavelength_nm: float) -> str | None:
         return "not a plate of the dataset"
     if not _has(ds, "BTDF") or 0.0 not in set(np.asarray(ds["incidence_deg"].values, float)):
         return "the dataset has no normal-incidence BTDF"
-    f_E = normal_btdf_rings(ds, plate, wavelength_nm, goniometer_for(ds))[2]
+    _, _, f_E, _ = normal_btdf_rings(ds, plate, wavelength_nm, goniometer_for(ds))
     if f_E.size < 3 or not np.all(np.isfinite(f_E) & (f_E > 0)):
         return f"its normal-incidence BTDF at {float(wavelength_nm):g} nm has fewer than 3 measured rings"
     return None
@@ -484,12 +481,12 @@ def build_scene(
         why = shape_unusable(ds, shape_plate, wl)
         if why:
             raise ValueError(f"shape_plate = {shape_plate!r}: {why}")
-        A, delta, f_E, rel_rings, rel_mean = normal_btdf_rings(ds, shape_plate, wl, gon)
+        A, delta, f_E, rel_rings = normal_btdf_rings(ds, shape_plate, wl, gon)
         shape = Shape(
             config=Walk(n_photons=SHAPE_PHOTONS * int(photons), n_steps=int(steps), lanes=int(lanes), grid=gon.grid(), track_azimuth=False,
                         precision=precision, front=front, back=back, devices=devices),
             thickness=f64(float(ds["thickness_mm"].sel(plate=shape_plate))), ring_weights=f64(A), delta=f64(delta),
-            f_E=f64(f_E), rel=f64(rel_rings), rel_mean=f64(rel_mean), weight=float(shape_weight), plate=str(shape_plate),
+            f_E=f64(f_E), rel=f64(rel_rings), weight=float(shape_weight), plate=str(shape_plate),
         )
     return Scene(
         config=config, thickness=f64(h_), n=f64(n), nu_in=f64(nu_), key=jax.random.key(seed),

@@ -40,19 +40,19 @@ Protocol
   part of the MC error the check walks do not share), e_mc the walks' RMS
   relative MC standard error (common random numbers: the check walks share
   the node walks' key, so the discrepancy misses the error common to both;
-  measured: with the BTDF rings, whose MC error is 1-3 percent against a
-  ring's 4, leaving it out made the 90 percent intervals hold the truth for
-  73-83 percent of 30 virtual samples).  The paper's angle weights are not used:
+  measured on a virtual sample of the calibration benchmark: the emulator
+  within 1 percent of a walk at the truth, both up to 4 percent from the
+  expected values, against e_mc of 1.3-2 percent).  The paper's angle weights are not used:
   the declared uncertainties say how good each value is.
   Where the scene has a `Shape` (the thinnest plate's normal-incidence BTDF,
   `_sampling.sample_dataset(joint_shape=...)`), its ring means join: the
   emulator carries their logs as further values (one shape walk per kappa
   node: the walk's histograms are for one kappa), and each ring's relative
-  residual s f_T / f_E - 1 has variance rel_mean^2 + e_model^2 + e_mc^2, rel_mean the
-  ring mean's standard error from its points' declared uncertainties
-  (independent points), with the scale factor s profiled out (the ring means'
-  level is the integrals' business; the shape is what pins Gamma on a thin
-  plate).
+  residual s f_T / f_E - 1 has variance rel^2 + e_model^2 + e_mc^2, rel the
+  ring's declared uncertainty (at normal incidence a ring's points are one
+  azimuth-averaged value, design.md, not independent measurements), with the
+  scale factor s profiled out (the ring means' level is the integrals'
+  business; the shape is what pins Gamma on a thin plate).
 - `sample(emulator, likelihood, prior, start, settings, checkpoint=...)`: emcee's
   affine-invariant ensemble, `vectorize=True` (all walkers of a step in one
   compiled call), walkers started in a small ball around the point fit, in
@@ -576,7 +576,7 @@ class Likelihood(eqx.Module):
         shape = {}
         if emulator.rings:
             shape = dict(f_E=jnp.asarray(scene.shape.f_E, dt),
-                         var_f=jnp.asarray(np.asarray(scene.shape.rel_mean, float) ** 2 + err2[C2:], dt))
+                         var_f=jnp.asarray(np.asarray(scene.shape.rel, float) ** 2 + err2[C2:], dt))
         return cls(E=jnp.asarray(np.concatenate([scene.R_E, scene.T_E]), dt), var=jnp.asarray(var, dt), **shape)
 
     def __call__(self, model: Array) -> Array:

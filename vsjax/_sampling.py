@@ -251,7 +251,8 @@ def _predictive(post, emu, scene, settings):
         # likelihood's profiled scale factor: the shape is what it compares
         sh = scene.shape
         f = v[:, 2 * C:]
-        w = 1 / (np.asarray(sh.rel_mean, float) ** 2 + np.asarray(emu.model_error, float)[2 * C:] ** 2)
+        w = 1 / (np.asarray(sh.rel, float) ** 2 + np.asarray(emu.model_error, float)[2 * C:] ** 2
+                 + np.asarray(emu.mc_rel, float)[2 * C:] ** 2)
         x = f / np.asarray(sh.f_E, float)
         f = f * (np.sum(w * x, axis=1, keepdims=True) / np.sum(w * x * x, axis=1, keepdims=True))
         edges = np.asarray(sh.config.grid.theta_edges, float)
@@ -260,7 +261,7 @@ def _predictive(post, emu, scene, settings):
         theta = 0.5 * (edges[t] + edges[np.add(t, 1)])
         pred["BTDF_rings"] = (("chain", "draw", "theta_deg"), f[None])
         obs = obs.assign(BTDF_rings_E=("theta_deg", np.asarray(sh.f_E, float)),
-                         rel_uncertainty_rings=("theta_deg", np.asarray(sh.rel_mean, float)))
+                         rel_uncertainty_rings=("theta_deg", np.asarray(sh.rel, float)))
         pred, obs = (d.assign_coords(theta_deg=theta) for d in (pred, obs))
         obs.attrs["shape_plate"] = sh.plate
     post.idata.add_groups(posterior_predictive=pred, observed_data=obs)

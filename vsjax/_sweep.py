@@ -146,7 +146,7 @@ def btdf_chi2(ds, plate, wl, fit: PointFit, n, settings: FitSettings, front, bac
     """chi^2 of the normal-incidence BTDF shape of `plate` at the fitted
     parameters, ring by ring (`normal_btdf_rings`), with 4x the fit's photons."""
     gon = goniometer_for(ds)
-    A, delta, fE, r, _ = normal_btdf_rings(ds, plate, wl, gon)
+    A, delta, fE, r = normal_btdf_rings(ds, plate, wl, gon)
     e = forward(
         float(ds["thickness_mm"].sel(plate=plate)), n, fit.mu, fit.kappa, fit.g, fit.gamma, 0.0,
         photons=settings.photons * 4, steps=settings.steps, seed=settings.seed, precision=settings.precision,
