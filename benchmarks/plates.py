@@ -8,8 +8,9 @@ accuracy with scale factors up to 1.03, for: the paper's three plates at four
 angles; its thinnest plate alone; the three plates at 10 degrees only; the
 three plates and a thin one (0.25 mm, h/mu = 2), with its normal-incidence
 BTDF shape in the likelihood and without; the thin plate alone (with it).
-Prints the relative 90 percent widths and writes results/plates.json and
-results/plates.png.
+The virtual rig's exits (every 2.5 degrees in theta, 15 in azimuth), so the
+normal-incidence BTDF has 36 rings.  Prints the relative 90 percent widths and
+writes results/plates.json and results/plates.png.
 """
 
 import argparse
@@ -21,6 +22,7 @@ import sys
 import vsjax
 from vsjax._design import Design, compare_designs, plot_designs
 from vsjax._posterior import NAMES, SAMPLE_PRESETS
+from vsjax._synth import VIRTUAL_EXITS
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 TRUTH = dict(mu=0.125, kappa=1.5e-3, g=0.7, gamma=2.4)
@@ -41,10 +43,10 @@ def main(argv=None):
     ap.add_argument("--out", default=os.path.join(HERE, "results"))
     args = ap.parse_args(argv)
     settings = SAMPLE_PRESETS[args.preset]
-    rows = compare_designs(TRUTH, DESIGNS, settings, progress=lambda m: print(m, file=sys.stderr, flush=True))
+    rows = compare_designs(TRUTH, DESIGNS, settings, exits=VIRTUAL_EXITS, progress=lambda m: print(m, file=sys.stderr, flush=True))
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, "plates.json"), "w") as f:
-        json.dump(dict(truth=TRUTH, preset=args.preset, settings=dataclasses.asdict(settings), vsjax_version=vsjax.__version__,
+        json.dump(dict(truth=TRUTH, preset=args.preset, exits="virtual rig: theta every 2.5, phi every 15 degrees", settings=dataclasses.asdict(settings), vsjax_version=vsjax.__version__,
                        designs=rows), f, indent=1)
     plot_designs(rows).savefig(os.path.join(args.out, "plates.png"), dpi=110)
     print("| design | BTDF shape | " + " | ".join(NAMES) + " | status |")

@@ -12,10 +12,12 @@ design suffices.
 
 A design's thinnest plate brings its normal-incidence BTDF shape into the
 likelihood where it is optically thin (`joint_shape`, as in `vsjax sample`):
-that shape, not R and T, is what pins Gamma (the fit issue's numbers: 31
-percent at h/mu = 2 against 1-2 percent in R and T).  The expected BTDF comes
-from a coarse goniometer (every 10 degrees in theta, three azimuths), so its
-ring means are those of three bins each.
+Gamma moves that shape far more than R and T (the fit issue's numbers: 31
+percent at h/mu = 2 against 1-2 percent).  Each theta ring of the shape counts
+once at the declared accuracy, so what the shape tells grows with the rings
+the goniometer has: `exits` (theta, phi) of its measured points, default a
+coarse set, every 10 degrees in theta and three azimuths, which keeps the
+synthesis cheap (`_synth.VIRTUAL_EXITS`: the virtual rig's 2.5 and 15 degrees).
 """
 
 from __future__ import annotations
@@ -30,8 +32,9 @@ from ._objective import build_scene
 from ._posterior import NAMES, Prior, SampleSettings
 from ._sampling import sample_wavelength
 
-# integral values only: a coarse goniometer keeps the synthesis cheap
-_COARSE = dict(theta=np.arange(5.0, 90, 10.0), phi=np.arange(30.0, 180, 60.0))
+# exit directions (theta, phi) of the virtual measurement: a coarse set keeps
+# the synthesis cheap
+_COARSE = (np.arange(5.0, 90, 10.0), np.arange(30.0, 180, 60.0))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,7 +48,8 @@ class Design:
 
 
 def compare_designs(truth: dict, designs, settings: SampleSettings, *, n: float = 1.495, data_photons: int = 50_000,
-                    wavelength_nm: float = 560.0, declared_rel_accuracy: float = 0.07, progress=None) -> list[dict]:
+                    wavelength_nm: float = 560.0, declared_rel_accuracy: float = 0.07, exits=None,
+                    progress=None) -> list[dict]:
     """One row per design: the posterior median, 90 percent width and its ratio
     to the truth per parameter, the status, the wall time (module docstring)."""
     from ._sweep import shape_plate_for
@@ -55,7 +59,8 @@ def compare_designs(truth: dict, designs, settings: SampleSettings, *, n: float 
     for d in designs:
         t0 = time.perf_counter()
         angles = tuple(float(a) for a in d.angles)
-        gon = Goniometer.from_points(_COARSE["theta"], _COARSE["phi"], incidence_deg=tuple(sorted({0.0, *angles})))
+        theta, phi = _COARSE if exits is None else exits
+        gon = Goniometer.from_points(theta, phi, incidence_deg=tuple(sorted({0.0, *angles})))
         ds = synthesize(truth, [wavelength_nm], d.plates, n=n, goniometer=gon, brdf_incidences=angles, btdf_incidences=(0.0,),
                         photons=data_photons, steps=settings.steps, seed=settings.seed + 101, precision=settings.precision,
                         declared_rel_accuracy=declared_rel_accuracy)

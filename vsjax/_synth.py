@@ -62,12 +62,14 @@ BRDF_INCIDENCES = (10.0, 20.0, 30.0, 45.0, 60.0)
 BTDF_INCIDENCES = (0.0, 10.0, 20.0, 30.0, 45.0, 60.0)
 
 
+# the virtual rig's measured exits (theta, phi), degrees
+VIRTUAL_EXITS = (np.arange(1.25, 90.0, 2.5), np.arange(7.5, 180.0, 15.0))
+
+
 def default_goniometer() -> Goniometer:
     """The virtual rig: exits every 2.5 degrees in theta and 15 in phi (bins
     centred on the measured points), the paper's incidences, a 2-degree cone."""
-    theta = np.arange(1.25, 90.0, 2.5)
-    phi = np.arange(7.5, 180.0, 15.0)
-    return Goniometer.from_points(theta, phi, incidence_deg=BTDF_INCIDENCES)
+    return Goniometer.from_points(*VIRTUAL_EXITS, incidence_deg=BTDF_INCIDENCES)
 
 
 @dataclasses.dataclass(frozen=True)

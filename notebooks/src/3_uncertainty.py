@@ -90,11 +90,13 @@ plot_designs(rows)
 # %% [markdown]
 # ## What the thin plate's BTDF shape buys
 #
-# With Gamma sampled too, the integrals of these two plates barely pin it: at a
-# fixed mean cosine, Gamma moves R and T by a percent or two.  The 0.2 mm plate
-# (h/mu 2) is thin enough for its normal-incidence BTDF shape to feel Gamma,
-# and `vsjax sample` puts that shape into the likelihood by default there
-# (`--joint-shape auto`).  The same designs, without the shape and with it:
+# With Gamma sampled too, the integrals of these two plates leave the mean
+# cosine, and with it mu and g, loosely pinned (the mu-g valley).  The 0.2 mm
+# plate (h/mu 2) is thin enough for its normal-incidence BTDF shape to carry
+# information, and `vsjax sample` puts that shape into the likelihood by
+# default there (`--joint-shape auto`).  The same designs, without the shape
+# and with it (the shape's nine rings of 10 degrees, each at the declared 7
+# percent):
 
 # %%
 designs = [Design("integrals only", PLATES, joint_shape=False), Design("integrals + BTDF shape of the 0.2 mm plate", PLATES)]
@@ -103,5 +105,16 @@ for r in rows:
     print(r["design"], {k: f"{100 * r[k]['relative_width90']:.0f} %" for k in ("mu", "g", "gamma", "mean_cosine")})
 plain, shaped = rows
 assert plain["shape_plate"] is None and shaped["shape_plate"] == "a"
-assert shaped["gamma"]["width90"] < 0.7 * plain["gamma"]["width90"]
+for k in ("mu", "mean_cosine"):
+    assert shaped[k]["width90"] < 0.5 * plain[k]["width90"], k
+for k in ("g", "gamma"):
+    assert shaped[k]["width90"] <= plain[k]["width90"], k
 plot_designs(rows)
+
+# %% [markdown]
+# The shape pins the mean cosine several times more tightly, and mu with it;
+# g and Gamma less, and Gamma only a little at nine coarse rings of 7 percent:
+# at a fixed mean cosine, Gamma changes the shape by a few percent per ring.  A goniometer with
+# finer theta steps (more rings) tells more; `compare_designs(...,
+# exits=VIRTUAL_EXITS)` simulates the virtual rig's 2.5 degrees, and
+# `benchmarks/plates.py` does so for the bundled material.
