@@ -590,9 +590,14 @@ class Likelihood(eqx.Module):
         # sum(x^2 / v)^(-1/2), which moves by a few percent across a posterior)
         x = model[:, C2:] / self.f_E[None]
         w = 1 / self.var_f[None]
-        s = jnp.sum(w * x, axis=-1, keepdims=True) / jnp.sum(w * x * x, axis=-1, keepdims=True)
-        rs = s * x - 1
+        rs = ring_scale(x, w, jnp) * x - 1
         return out - 0.5 * jnp.sum(w * rs * rs, axis=-1)
+
+
+def ring_scale(x, w, xp=np):
+    """The scale factor s (W, 1) that brings model / data ratios x (W, rings)
+    closest to 1 in weighted least squares (weights w)."""
+    return xp.sum(w * x, axis=-1, keepdims=True) / xp.sum(w * x * x, axis=-1, keepdims=True)
 
 
 @eqx.filter_jit

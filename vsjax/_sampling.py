@@ -36,7 +36,7 @@ from ._files import replace_atomically, write_text
 from ._objective import PAPER_ANGLES, build_scene
 from ._posterior import (
     CHAIN_FIELDS, NAMES, Likelihood, Prior, SampleSettings, box_edges_touched, build_emulator, compare_with_walks,
-    emulator_box, multimodality, sample, validate_emulator,
+    emulator_box, multimodality, ring_scale, sample, validate_emulator,
 )
 from ._version import __version__
 
@@ -250,11 +250,9 @@ def _predictive(post, emu, scene, settings):
         # the shape plate's ring means, each draw scaled to the data by the
         # likelihood's profiled scale factor: the shape is what it compares
         sh = scene.shape
+        like = Likelihood.of(scene, emu, settings.scale_max)
         f = v[:, 2 * C:]
-        w = 1 / (np.asarray(sh.rel, float) ** 2 + np.asarray(emu.model_error, float)[2 * C:] ** 2
-                 + np.asarray(emu.mc_rel, float)[2 * C:] ** 2)
-        x = f / np.asarray(sh.f_E, float)
-        f = f * (np.sum(w * x, axis=1, keepdims=True) / np.sum(w * x * x, axis=1, keepdims=True))
+        f = f * ring_scale(f / np.asarray(like.f_E, float), 1 / np.asarray(like.var_f, float))
         edges = np.asarray(sh.config.grid.theta_edges, float)
         n_phi = len(sh.config.grid.phi_edges) - 1
         t = [int(np.flatnonzero(row)[0]) // n_phi for row in np.asarray(sh.ring_weights)]

@@ -526,8 +526,7 @@ def fit_dataset(
         )
 
     def shape_at(w, search=False):  # the thinnest plate's BTDF shape joins the fits where it was measured
-        use = joint or (search and joint_shape == "auto")
-        return thin if use and shape_unusable(ds, thin, w) is None else None
+        return shape_plate_for(ds, w, base["mu"], True if search and joint_shape == "auto" else joint_shape)
 
     lock = threading.Lock()
 
