@@ -33,7 +33,8 @@ def _run(capsys, argv):
 
 def test_sample_from_data_json_exit_status_resume_and_report(capsys, data_file, tmp_path):
     out = str(tmp_path / "post")
-    base = ["sample", data_file, "--out", out, "--gamma", "1.5", "--preset", "quick", "--no-modes", "--json"]
+    # the BTDF shape is left out here (the CI budget): test_posterior covers it, with its predictive rings
+    base = ["sample", data_file, "--out", out, "--gamma", "1.5", "--preset", "quick", "--no-modes", "--joint-shape", "off", "--json"]
     code, doc = _run(capsys, base + ["--max-steps", "200", "--ess", "100000"])
     assert code == EXIT_NOT_CONVERGED  # an ESS of 1e5 in 200 steps is impossible, and the exit status says so
     (entry,) = doc["wavelengths"]
@@ -43,7 +44,7 @@ def test_sample_from_data_json_exit_status_resume_and_report(capsys, data_file, 
             assert np.isfinite(entry[k][field]), (k, field)
         assert entry[k]["q05"] <= entry[k]["median"] <= entry[k]["q95"]
     assert entry["gamma"]["verdict"] == "fixed" and entry["gamma"]["median"] == 1.5
-    assert entry["shape_plate"] == "a"  # these plates are thin (h/mu 2): the BTDF shape joined the likelihood
+    assert entry["shape_plate"] is None  # --joint-shape off, though these plates are thin
     assert os.path.exists(os.path.join(out, "fit.nc")) and os.path.exists(os.path.join(out, "posterior_560nm.nc"))
     # a rerun with the same settings does nothing new; continuing extends the chain
     code, again = _run(capsys, base + ["--max-steps", "200", "--ess", "100000"])
@@ -56,11 +57,7 @@ def test_sample_from_data_json_exit_status_resume_and_report(capsys, data_file, 
     code, rep = _run(capsys, ["report", out, "--json"])
     assert code == 0
     page = open(rep["report"]).read()
-    assert "560 nm" in page and "corner_560nm.png" in page and "Correlations" in page and "BTDF shape of plate a" in page
-    import arviz as az
-
-    pp = az.from_netcdf(os.path.join(out, "posterior_560nm.nc"), engine="h5netcdf").posterior_predictive
-    assert pp["BTDF_rings"].shape[-1] == pp["theta_deg"].size > 3 and np.all(pp["BTDF_rings"].values > 0)
+    assert "560 nm" in page and "corner_560nm.png" in page and "Correlations" in page and "integral R and T only" in page
     for name in ("corner_560nm.png", "predictive_560nm.png"):
         assert os.path.getsize(os.path.join(out, name)) > 1000
 

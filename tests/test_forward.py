@@ -10,6 +10,7 @@ Every run checks R + T + A + residual = 1 (`_closed`).
 """
 
 import math
+import os
 
 import equinox as eqx
 import jax
@@ -166,6 +167,8 @@ def test_streams_make_cases_independent():
             vsjax.forward_batch([case, case], photons=2000, steps=STEPS, streams=bad)
 
 
+@pytest.mark.skipif(os.environ.get("VSJAX_SLOW") != "1", reason="20 s: run with VSJAX_SLOW=1 (the CI budget; test_rng.py checks "
+                    "the streams' uniformity and independence)")
 def test_hash_and_threefry_generators_agree():
     """Two independent generators drive the same walk to the same answer within
     4 combined standard errors on the paper's plate (tau = 10, albedo 0.999,

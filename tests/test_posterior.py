@@ -21,7 +21,9 @@ from vsjax._posterior import (
     Emulator, Likelihood, Prior, SampleSettings, _basis, _chebyshev, _lobatto, basis_indices, box_edges_touched, build_emulator,
     emulator_box, fit_series, from_u, halton, sample, to_u, to_x, validate_emulator, walk_points, widened,
 )
+from vsjax._sampling import _predictive
 from vsjax._synth import Noise, add_noise, synthesize
+from vsjax.report import plot_predictive
 
 PLATES = {"a": 0.2, "b": 0.3, "c": 0.5}
 TRUTH = dict(mu=0.1, kappa=0.01, g=0.7, gamma=2.0)
@@ -246,3 +248,8 @@ def test_the_thin_plates_btdf_shape_in_the_likelihood(data, emulated):
             s = post.summary[k]
             assert s["q025"] < TRUTH[k] < s["q975"], (k, s)
     assert json.dumps(plain.correlation)  # serialisable
+    # the predictive rings (scaled as the likelihood scales them) and their figure
+    _predictive(joint, emu_s, shaped, settings)
+    pp = joint.idata.posterior_predictive
+    assert pp["BTDF_rings"].shape[-1] == pp["theta_deg"].size == rings and np.all(pp["BTDF_rings"].values > 0)
+    assert len(plot_predictive(joint.idata).axes) == 3
