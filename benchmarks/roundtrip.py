@@ -149,8 +149,10 @@ def main(argv=None):
                     help="only the Gamma-searched rows (about 20 minutes), into results/roundtrip_searched.json")
     ap.add_argument("--thin", action="store_true",
                     help="all sets with an h/mu 2 plate, Gamma fixed and searched (about 45 minutes), into results/roundtrip_thin.json")
+    ap.add_argument("--noise-only", action="store_true",
+                    help="only the noise-seed table (set 0, Gamma fixed), into results/roundtrip_noise.json")
     args = ap.parse_args(argv)
-    sets = SETS[:2] if args.quick else SETS
+    sets = SETS[:1] if args.noise_only else SETS[:2] if args.quick else SETS
     presets = ("standard",) if args.quick else ("standard", "precise")
     seeds = 3 if args.quick else args.seeds
     out = dict(
@@ -159,7 +161,7 @@ def main(argv=None):
         presets={p: dataclasses.asdict(FIT_PRESETS[p]) for p in ("standard", "precise")},
         fixed=[], searched=[], noise=[],
     )
-    name = "roundtrip_thin.json" if args.thin else "roundtrip_searched.json" if args.searched_only else "roundtrip.json"
+    name = "roundtrip_noise.json" if args.noise_only else "roundtrip_thin.json" if args.thin else "roundtrip_searched.json" if args.searched_only else "roundtrip.json"
     path = os.path.join(HERE, "results", name)
 
     def save():
@@ -179,7 +181,7 @@ def main(argv=None):
     for truth in sets[:1] if args.searched_only else sets:
         ds = data(truth, args.data_photons)
         clean.append(ds)
-        for preset in () if args.searched_only else presets:
+        for preset in () if args.searched_only or args.noise_only else presets:
             row = dict(truth=truth, preset=preset, **fixed_gamma(ds, truth, preset))
             out["fixed"].append(row)
             save()
@@ -190,7 +192,7 @@ def main(argv=None):
     print("\n## Gamma searched, noise-free, standard preset: error %")
     print("| set | plates | Gamma | interval | determined | chi^2 noise | mean cosine | mu | kappa | g | s |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
-    for truth, ds in zip(sets[:1], clean):
+    for truth, ds in zip(sets[:1], [] if args.noise_only else clean):
         for thin in (False, True):
             d = data(truth, args.data_photons, thin=True) if thin else ds
             row = dict(truth=truth, thin_plate=thin, **searched_gamma(d, truth, "standard"))

@@ -31,8 +31,8 @@ Protocol
   relative discrepancy per value is the emulator's model error.  It contains
   the MC error of the check walks, so it over-counts the emulator's error by
   at most the MC error.
-- `Likelihood`: relative Gaussian errors, model / data - 1, with variance per
-  value  rel^2 + scale_max^2 / 3 + e_model^2 + e_mc^2:  rel the dataset's declared
+- `Likelihood`: Gaussian errors relative to the true value, data / model - 1
+  (with the normalisation -log model), variance per value  rel^2 + scale_max^2 / 3 + e_model^2 + e_mc^2:  rel the dataset's declared
   relative uncertainty of that value; the paper's per-distribution scale factor
   (uniform in [1 - s, 1 + s], one per integral value as `_synth.Noise` draws it)
   marginalised in the Gaussian approximation, which adds its variance s^2/3;
@@ -48,7 +48,7 @@ Protocol
   `_sampling.sample_dataset(joint_shape=...)`), its ring means join: the
   emulator carries their logs as further values (one shape walk per kappa
   node: the walk's histograms are for one kappa), and each ring's relative
-  residual s f_T / f_E - 1 has variance rel^2 + e_model^2 + e_mc^2, rel the
+  residual f_E / (s f_T) - 1 has variance rel^2 + e_model^2 + e_mc^2, rel the
   ring's declared uncertainty (at normal incidence a ring's points are one
   azimuth-averaged value, design.md, not independent measurements), with the
   scale factor s profiled out (the ring means' level is the integrals'
@@ -580,24 +580,36 @@ class Likelihood(eqx.Module):
         return cls(E=jnp.asarray(np.concatenate([scene.R_E, scene.T_E]), dt), var=jnp.asarray(var, dt), **shape)
 
     def __call__(self, model: Array) -> Array:
+        # errors relative to the true value (the model), as the instrument's are
+        # and `_synth.Noise` draws them: data / model - 1 over the model's scale,
+        # with the Gaussian's normalisation -log(model / data).  Relative to the
+        # data instead, values that came out low would weigh more and pull the
+        # model low, and 1 - R - T up (measured over the calibration's 60
+        # virtual samples: kappa's posterior median 9 percent high on average)
         C2 = self.E.shape[0]
-        r = model[:, :C2] / self.E[None] - 1
-        out = -0.5 * jnp.sum(r * r / self.var[None], axis=-1)
+        m = model[:, :C2]
+        r = self.E[None] / m - 1
+        out = -0.5 * jnp.sum(r * r / self.var[None], axis=-1) - jnp.sum(jnp.log(m / self.E[None]), axis=-1)
         if self.f_E is None:
             return out
-        # the ring means up to the distribution's scale factor s, at its
-        # weighted least-squares value (a flat prior on s would add a factor
-        # sum(x^2 / v)^(-1/2), which moves by a few percent across a posterior)
-        x = model[:, C2:] / self.f_E[None]
+        # the ring means up to the distribution's scale factor s, at the value
+        # that maximises their likelihood (a flat prior on s would add a factor
+        # that moves by a few percent across a posterior)
         w = 1 / self.var_f[None]
-        rs = ring_scale(x, w, jnp) * x - 1
-        return out - 0.5 * jnp.sum(w * rs * rs, axis=-1)
+        f = ring_scale(model[:, C2:], self.f_E[None], w, jnp) * model[:, C2:]
+        rs = self.f_E[None] / f - 1
+        return out - 0.5 * jnp.sum(w * rs * rs, axis=-1) - jnp.sum(jnp.log(f / self.f_E[None]), axis=-1)
 
 
-def ring_scale(x, w, xp=np):
-    """The scale factor s (W, 1) that brings model / data ratios x (W, rings)
-    closest to 1 in weighted least squares (weights w)."""
-    return xp.sum(w * x, axis=-1, keepdims=True) / xp.sum(w * x * x, axis=-1, keepdims=True)
+def ring_scale(f, f_E, w, xp=np):
+    """The scale factor s (W, 1) of the model's ring means f (W, rings) that
+    maximises the rings' likelihood against the measured f_E (weights w = 1 /
+    relative variance, `Likelihood`): with y = f_E / f, 1 / s is the positive
+    root of q^2 sum(w y^2) - q sum(w y) - rings = 0."""
+    y = f_E / f
+    a = xp.sum(w * y * y, axis=-1, keepdims=True)
+    b = xp.sum(w * y, axis=-1, keepdims=True)
+    return 2 * a / (b + xp.sqrt(b * b + 4 * a * y.shape[-1]))
 
 
 @eqx.filter_jit

@@ -518,9 +518,9 @@ def fit_dataset(
         progress(f"resuming: {len(done)} of {wl.size} wavelengths already fitted")
     finished = len(done)
 
-    def scene_at(w, g_value, shape_plate=None):
+    def scene_at(w, g_value, shape_plate=None, hg=None):
         return build_scene(
-            ds, w, gamma_fixed_hg=(g_value == 1.5), angles=angles, weights=weights, plates=plates, source=source, n=n,
+            ds, w, gamma_fixed_hg=(g_value == 1.5) if hg is None else hg, angles=angles, weights=weights, plates=plates, source=source, n=n,
             photons=settings.photons, steps=settings.steps, seed=settings.seed, precision=settings.precision,
             front=front, back=back, shape_plate=shape_plate, devices=settings.devices,
         )
@@ -547,7 +547,10 @@ def fit_dataset(
         if gamma is None and (per_wavelength_gamma or gamma_search is None):
             warm = base if neighbour is None else dict(mu=neighbour.mu, kappa=neighbour.kappa, g=neighbour.g)
             gs, searched = search_gamma(
-                ds, w, lambda gm: scene_at(w, gm, shape_at(w, search=True)), warm, settings, n_w, front, back, gamma_grid,
+                # one program for every Gamma of the grid (the GHG sampler; its Gamma 1.5 is
+                # HG): the cheaper HG sampler at 1.5 would compile its own (measured: 30-45 s
+                # of compiling on the bundled PMMA's rough faces, quick preset)
+                ds, w, lambda gm: scene_at(w, gm, shape_at(w, search=True), hg=False), warm, settings, n_w, front, back, gamma_grid,
                 progress,
                 warm=neighbour is not None,
             )
