@@ -253,3 +253,32 @@ def test_the_thin_plates_btdf_shape_in_the_likelihood(data, emulated):
     pp = joint.idata.posterior_predictive
     assert pp["BTDF_rings"].shape[-1] == pp["theta_deg"].size == rings and np.all(pp["BTDF_rings"].values > 0)
     assert len(plot_predictive(joint.idata).axes) == 3
+
+
+def test_likelihood_errors_are_relative_to_the_true_value():
+    """Values drawn as the virtual samples draw them (each the truth times a
+    scale factor within 3 percent and 1 + 7 percent noise, `_synth.Noise`):
+    the posterior of a common level c (flat in log c, on a grid) is
+    calibrated.  Over 400 draws its mean of log c sits at the truth within 4
+    standard errors, and its 90 percent interval holds the truth in 90 percent
+    of them within 3 binomial sd.  Errors relative to the data instead (model /
+    data - 1) pull c low by about 2 var (measured on these draws: mean log c
+    -0.0102, standard error 0.0008; the interval held the truth in 82 percent)."""
+    rng = np.random.default_rng(5)
+    noise = Noise(rel=0.07, scale_max=0.03)
+    t = np.linspace(0.05, 0.9, 24)  # the true values (any positive levels)
+    var = jnp.full(t.size, noise.rel**2 + noise.scale_max**2 / 3)
+    grid = np.linspace(-0.12, 0.12, 1201)  # log c; the posterior's sd is about 0.015
+    model = jnp.asarray(np.exp(grid)[:, None] * t[None])
+    means, inside = [], []
+    for _ in range(400):
+        E = t * np.array([noise.factors(rng, ()) for _ in t])
+        lp = np.asarray(Likelihood(E=jnp.asarray(E), var=var)(model), float)
+        p = np.exp(lp - lp.max())
+        p /= p.sum()
+        means.append(float(np.sum(p * grid)))
+        cdf = np.cumsum(p)
+        inside.append(grid[np.searchsorted(cdf, 0.05)] <= 0 <= grid[np.searchsorted(cdf, 0.95)])
+    n = len(means)
+    assert abs(np.mean(means)) < 4 * np.std(means) / np.sqrt(n), np.mean(means)
+    assert abs(np.mean(inside) - 0.9) < 3 * np.sqrt(0.9 * 0.1 / n), np.mean(inside)
