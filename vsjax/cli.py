@@ -421,7 +421,7 @@ DEMO_MIB = 100
 # wavelength's fit, per sampled wavelength: the time-left estimate.  quick:
 # measured on the bundled PMMA (rough faces, 2 cores, README); standard: scaled
 # from it by the photon counts, not measured
-DEMO_COSTS = {"quick": (28.0, 400.0, 115.0), "standard": (100.0, 1500.0, 300.0)}
+DEMO_COSTS = {"quick": (40.0, 360.0, 150.0), "standard": (100.0, 1500.0, 300.0)}
 
 
 class _Stages:
