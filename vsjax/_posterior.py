@@ -32,7 +32,8 @@ Protocol
   the MC error of the check walks, so it over-counts the emulator's error by
   at most the MC error.
 - `Likelihood`: Gaussian errors relative to the true value, data / model - 1
-  (with the normalisation -log model), variance per value  rel^2 + scale_max^2 / 3 + e_model^2 + e_mc^2:  rel the dataset's declared
+  (with the normalisation -log model), variance per value
+  rel^2 + scale_max^2 / 3 + e_model^2 + e_mc^2:  rel the dataset's declared
   relative uncertainty of that value; the paper's per-distribution scale factor
   (uniform in [1 - s, 1 + s], one per integral value as `_synth.Noise` draws it)
   marginalised in the Gaussian approximation, which adds its variance s^2/3;

@@ -548,8 +548,9 @@ def fit_dataset(
             warm = base if neighbour is None else dict(mu=neighbour.mu, kappa=neighbour.kappa, g=neighbour.g)
             gs, searched = search_gamma(
                 # one program for every Gamma of the grid (the GHG sampler; its Gamma 1.5 is
-                # HG): the cheaper HG sampler at 1.5 would compile its own (measured: 30-45 s
-                # of compiling on the bundled PMMA's rough faces, quick preset)
+                # HG): the HG sampler at 1.5 compiled programs of its own (measured on the
+                # bundled PMMA's rough faces, quick preset: three fewer, about 40 s of
+                # compiling saved; GHG costs 4 percent more per evaluation)
                 ds, w, lambda gm: scene_at(w, gm, shape_at(w, search=True), hg=False), warm, settings, n_w, front, back, gamma_grid,
                 progress,
                 warm=neighbour is not None,
