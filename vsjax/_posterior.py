@@ -588,26 +588,24 @@ class Likelihood(eqx.Module):
         # model low, and 1 - R - T up (measured over the calibration's 60
         # virtual samples: kappa's posterior median 9 percent high on average)
         C2 = self.E.shape[0]
-        m = model[:, :C2]
-        r = self.E[None] / m - 1
-        out = -0.5 * jnp.sum(r * r / self.var[None], axis=-1) - jnp.sum(jnp.log(m / self.E[None]), axis=-1)
+        y = self.E[None] / model[:, :C2]  # data / model
+        out = -0.5 * jnp.sum((y - 1) ** 2 / self.var[None], axis=-1) + jnp.sum(jnp.log(y), axis=-1)
         if self.f_E is None:
             return out
         # the ring means up to the distribution's scale factor s, at the value
         # that maximises their likelihood (a flat prior on s would add a factor
         # that moves by a few percent across a posterior)
         w = 1 / self.var_f[None]
-        f = ring_scale(model[:, C2:], self.f_E[None], w, jnp) * model[:, C2:]
-        rs = self.f_E[None] / f - 1
-        return out - 0.5 * jnp.sum(w * rs * rs, axis=-1) - jnp.sum(jnp.log(f / self.f_E[None]), axis=-1)
+        y = self.f_E[None] / model[:, C2:]
+        y = y / ring_scale(y, w, jnp)
+        return out - 0.5 * jnp.sum(w * (y - 1) ** 2, axis=-1) + jnp.sum(jnp.log(y), axis=-1)
 
 
-def ring_scale(f, f_E, w, xp=np):
-    """The scale factor s (W, 1) of the model's ring means f (W, rings) that
-    maximises the rings' likelihood against the measured f_E (weights w = 1 /
-    relative variance, `Likelihood`): with y = f_E / f, 1 / s is the positive
-    root of q^2 sum(w y^2) - q sum(w y) - rings = 0."""
-    y = f_E / f
+def ring_scale(y, w, xp=np):
+    """The scale factor s (W, 1) of the model's ring means that maximises the
+    rings' likelihood (`Likelihood`), from y (W, rings), the measured over the
+    model's ring means, and weights w = 1 / relative variance: 1 / s is the
+    positive root of q^2 sum(w y^2) - q sum(w y) - rings = 0."""
     a = xp.sum(w * y * y, axis=-1, keepdims=True)
     b = xp.sum(w * y, axis=-1, keepdims=True)
     return 2 * a / (b + xp.sqrt(b * b + 4 * a * y.shape[-1]))

@@ -252,7 +252,7 @@ def _predictive(post, emu, scene, settings):
         sh = scene.shape
         like = Likelihood.of(scene, emu, settings.scale_max)
         f = v[:, 2 * C:]
-        f = f * ring_scale(f, np.asarray(like.f_E, float), 1 / np.asarray(like.var_f, float))
+        f = f * ring_scale(np.asarray(like.f_E, float) / f, 1 / np.asarray(like.var_f, float))
         edges = np.asarray(sh.config.grid.theta_edges, float)
         n_phi = len(sh.config.grid.phi_edges) - 1
         t = [int(np.flatnonzero(row)[0]) // n_phi for row in np.asarray(sh.ring_weights)]
