@@ -305,9 +305,23 @@ def _linearize(scene, gamma, photons, theta, kappa, profile: bool):
     the Jacobian (2C, 3) of R/R_E, T/T_E in (log mu, logit kappa, atanh g) at
     that kappa: central differences of `UNCERTAINTY_STEP` from half the photons
     each, with two different keys (so the four side walks cost two full ones),
-    and exact differences in kappa."""
-    mu, _, g = _params(theta, "profile")
-    tally = scene_tally(scene, mu, g, gamma, photons)
+    and exact differences in kappa.  The nine walks (the centre, four sides per
+    key) are one mapped call, so the program holds one copy of the walk
+    (compiling three cost two walk compilations more, 5-10 s each on rough faces)."""
+    h = UNCERTAINTY_STEP
+    sides = theta[None, :] + h * jnp.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]], theta.dtype)
+    thetas = jnp.concatenate([theta[None, :], sides, sides])
+    keys = jnp.stack([scene.key] * 5 + [jax.random.fold_in(scene.key, 1)] * 4)
+    half = jnp.maximum(photons // 2, 1)
+    counts = jnp.concatenate([photons[None], jnp.full((8,), half)])
+
+    def one(a):
+        t, key, count = a
+        m, _, gg = _params(t, "profile")
+        return scene_tally(eqx.tree_at(lambda s: s.key, scene, key), m, gg, gamma, count)
+
+    tallies = jax.lax.map(one, (thetas, keys, counts))
+    tally = jax.tree_util.tree_map(lambda x: x[0], tallies)
     if profile:
         kappa, _ = profile_kappa(scene, tally)
     E = jnp.concatenate([scene.R_E, scene.T_E])
@@ -316,20 +330,12 @@ def _linearize(scene, gamma, photons, theta, kappa, profile: bool):
     z = jnp.log(kappa) - jnp.log1p(-kappa)
     at_z = lambda dz: rel(model_values(scene, tally, 1 / (1 + jnp.exp(-(z + dz)))))
     dk = (at_z(_KAPPA_STEP) - at_z(-_KAPPA_STEP)) / (2 * _KAPPA_STEP)
-    h = UNCERTAINTY_STEP
-    pts = theta[None, :] + h * jnp.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]], theta.dtype)
-    half = jnp.maximum(photons // 2, 1)
+    v = jax.vmap(lambda i: rel(model_values(scene, jax.tree_util.tree_map(lambda x: x[i], tallies), kappa)))(jnp.arange(1, 9))
 
-    def jacobian(sc):
-        def side(t):
-            m, _, gg = _params(t, "profile")
-            return rel(model_values(sc, scene_tally(sc, m, gg, gamma, half), kappa))
-
-        v = jax.lax.map(side, pts)
+    def jacobian(v):  # v: the four sides' values (+mu, +g, -mu, -g)
         return jnp.stack([(v[0] - v[2]) / (2 * h), dk, (v[1] - v[3]) / (2 * h)], axis=1)
 
-    other = eqx.tree_at(lambda s: s.key, scene, jax.random.fold_in(scene.key, 1))
-    return kappa, centre, jacobian(scene), jacobian(other)
+    return kappa, centre, jacobian(v[:4]), jacobian(v[4:])
 
 
 def _linearized(scene, gamma, photons, theta, kappa=None):
@@ -420,9 +426,9 @@ def _along_valley(scene, gamma, photons, theta, f0, J, Rs, Ts, kappa):
 
 
 def sized(scene: Scene, photons: int) -> Scene:
-    """The scene compiled for `photons` photons per configuration: the walk has
-    as many lanes as photons (up to its lane cap), so a stage with fewer photons
-    runs narrower (one more compilation, several times cheaper per evaluation)."""
+    """The scene compiled for `photons` photons per configuration (its walks'
+    lanes: as many as photons, up to the lane cap); fewer photons then run in
+    the same program."""
     scene = eqx.tree_at(lambda s: s.config.n_photons, scene, int(photons))
     if scene.shape is not None:
         scene = eqx.tree_at(lambda s: s.shape.config.n_photons, scene, SHAPE_PHOTONS * int(photons))
@@ -441,13 +447,19 @@ def fit_wavelength(
     """
     check_range("gamma", gamma, 0, low_open=True)
     t0 = time.perf_counter()
+    # every stage on the program of the final photon count: fewer photons
+    # (`photons_start`) run as fast in it (its lanes narrow as photons end;
+    # measured on the bundled PMMA, rough faces: 1.97 s per three points for
+    # 1e3 photons in the 5e3-lane program, 1.95 s in a 1e3-lane one, the same
+    # counts) and a program of their own cost one more compilation (7-16 s)
+    scene = sized(scene, settings.photons)
     start = {**DEFAULT_START, **(start or {})}
     m = settings.method
     theta = _to_theta(start["mu"], start["kappa"], start["g"], m)
     stages, evaluations = [], 0
     if m == "gauss-newton":
         for photons in (settings.photons,) if warm else (settings.photons_start, settings.photons):
-            theta, f, ev, ok = _gauss_newton(sized(scene, photons), gamma, photons, theta, settings)
+            theta, f, ev, ok = _gauss_newton(scene, gamma, photons, theta, settings)
             evaluations += ev
             stages.append(dict(photons=photons, phi=f, evaluations=ev, ok=ok))
         status = "converged" if ok else "max_iterations"
@@ -479,7 +491,7 @@ def _simplex_stages(scene, gamma, theta, settings, stages):
     plan = [(settings.photons_start, settings.step_start), (settings.photons, settings.step_final)]
     best_f = math.inf
     for (photons, step), rtol in zip(plan, (10 * settings.rtol, settings.rtol)):
-        theta, f, ev, ok = _nelder_mead(sized(scene, photons), gamma, photons, theta, step, settings, rtol)
+        theta, f, ev, ok = _nelder_mead(scene, gamma, photons, theta, step, settings, rtol)
         evaluations += ev
         stages.append(dict(photons=photons, step=step, phi=f, evaluations=ev, ok=ok))
         best_f = f
