@@ -8,6 +8,7 @@ parameter standard deviations (`*_mc`), and the round trips allow 4 of them
 keep walks short for CI.
 """
 
+import dataclasses
 import json
 import math
 import os
@@ -211,13 +212,13 @@ def test_profile_repeats_are_independent_streams_of_both_criteria(sphere_data):
         assert _repeats(*args) == reps
 
 
-def _fake_search(monkeypatch, profile, noise=0.1, grid=(1.5, 2.0, 2.5, 3.0, 3.5)):
+def _fake_search(monkeypatch, profile, noise=0.1, grid=(1.5, 2.0, 2.5, 3.0, 3.5), mean_cosine=0.8):
     """`search_gamma` with the inner fits replaced by a known chi^2 profile
     (and its repeats by values `noise` apart): the search's own logic alone."""
     from vsjax import _sweep
 
     monkeypatch.setattr(_sweep, "fit_wavelength", lambda scene, gamma, cur, settings, warm=False: SimpleNamespace(
-        mu=0.1, kappa=0.01, g=0.7, gamma=gamma, mean_cosine=0.8))
+        mu=0.1, kappa=0.01, g=0.7, gamma=gamma, mean_cosine=mean_cosine))
     monkeypatch.setattr(_sweep, "fit_chi2", lambda scene, fit, photons: (profile(fit.gamma), 20))
     monkeypatch.setattr(_sweep, "_repeats", lambda scene, fit, *a: [profile(fit.gamma) + d * noise for d in (-1, 0, 1)])
     scene = SimpleNamespace(shape="a")
@@ -248,8 +249,12 @@ def test_gamma_grid_extends_where_chi2_still_falls_at_its_end(monkeypatch):
     gs = _fake_search(monkeypatch, lambda g: 30 - 0.1 * g, noise=1.0)
     assert sorted(gs.grid) == [1.5, 2.0, 2.5, 3.0, 3.5] and not gs.determined, gs
     # far below: two steps (1.0, 0.5, the lower limit), then it stops, undetermined
-    gs = _fake_search(monkeypatch, lambda g: 40 * (g - 0.1) ** 2 + 30)
+    gs = _fake_search(monkeypatch, lambda g: 40 * (g - 0.1) ** 2 + 30, mean_cosine=0.3)
     assert min(gs.grid) == _sweep.GAMMA_LIMITS[0] and len(gs.grid) == 7 and not gs.determined, gs
+    # but not to a Gamma where no GHG function has the fits' mean cosine (below
+    # Gamma 1 it is at most Gamma / (2 - Gamma): 1/3 at 0.5; 0.8 needs g 0.98 at 1)
+    gs = _fake_search(monkeypatch, lambda g: 40 * (g - 0.1) ** 2 + 30, mean_cosine=0.8)
+    assert min(gs.grid) == 1.0 and not gs.determined and "no GHG function there has the mean cosine 0.800" in gs.note, gs
 
 
 @pytest.mark.skipif(os.environ.get("VSJAX_SLOW") != "1", reason="31 s: run with VSJAX_SLOW=1 (the CI budget; the README "
@@ -313,6 +318,45 @@ def test_resume_skips_finished_wavelengths_and_ends_identically(sphere_data, tmp
     for k in ("mu", "kappa", "g", "phi"):
         np.testing.assert_array_equal(resumed[k].values, full[k].values)
     assert bool(resumed["done"].all())
+
+
+def test_resume_keeps_the_gamma_search_points_finished_before_an_interruption(sphere_data, tmp_path, monkeypatch):
+    """A run interrupted inside the Gamma search (after two of its inner fits)
+    resumes without refitting those two, and ends where an uninterrupted run
+    ends: the same search (grid, chi^2, interval) and the same fit."""
+    from vsjax import _sweep
+
+    kw = dict(settings=dataclasses.replace(SMALL, photons=500, photons_start=250), central_starts=1, wavelengths=[560.0],
+              gamma_grid=(1.5, 2.5, 3.5))
+    calls = []
+    inner = _sweep.fit_wavelength
+
+    def counted(*a, **k):
+        if len(calls) == stop_at:
+            raise KeyboardInterrupt
+        calls.append(a[1])
+        return inner(*a, **k)
+
+    monkeypatch.setattr(_sweep, "fit_wavelength", counted)
+    stop_at = None
+    full = fit_dataset(sphere_data, out=str(tmp_path / "full.nc"), **kw)
+    full_calls, out = list(calls), str(tmp_path / "part.nc")
+    calls.clear()
+    stop_at = 2
+    with pytest.raises(KeyboardInterrupt):
+        fit_dataset(sphere_data, out=out, **kw)
+    assert calls == [1.5, 2.5]
+    done, gs, pending = _sweep._load_done(out, full.attrs["settings_hash"])
+    assert not done and gs is None and sorted(pending[560.0]) == [1.5, 2.5]
+    calls.clear()
+    stop_at, log = None, []
+    resumed = fit_dataset(sphere_data, out=out, progress=log.append, **kw)
+    assert calls == full_calls[2:], (calls, full_calls)  # the search's last value, then the central fit
+    assert sum("fitted before the interruption" in m for m in log) == 2
+    assert resumed.attrs["gamma_search"] == full.attrs["gamma_search"]
+    for k in ("mu", "kappa", "g", "gamma", "phi"):
+        np.testing.assert_array_equal(resumed[k].values, full[k].values)
+    assert _sweep.SEARCH_POINTS not in resumed.attrs  # the finished search lives in gamma_search
 
 
 def test_resume_refuses_other_settings(sphere_data, tmp_path):

@@ -407,7 +407,7 @@ def _along_valley(scene, gamma, photons, theta, f0, J, Rs, Ts, kappa):
     mu, g = math.exp(theta[0]), math.tanh(theta[1])
     v = np.asarray(_uncertainty(scene, J, Rs, Ts, mu, kappa, g, gamma)["weakest"])
     d = np.array([v[0], v[2]])  # kappa follows by the profile
-    if np.linalg.norm(d) < 0.3:  # the weak direction is kappa's own
+    if not np.linalg.norm(d) >= 0.3:  # the weak direction is kappa's own (or the walks failed)
         return None, 0
     d = d / np.linalg.norm(d)
     g_, p_ = jnp.asarray(gamma, float), jnp.asarray(photons, jnp.int32)
@@ -533,6 +533,10 @@ def _uncertainty(scene: Scene, J, R_stderr, T_stderr, mu, kappa, g, gamma) -> di
     mc = np.concatenate([R_stderr, T_stderr]) / E  # relative
     dmc = float(jax.grad(lambda x: ghg_mean_cosine(x, jnp.asarray(float(gamma))))(jnp.asarray(float(g))))
     out = {}
+    if not (np.all(np.isfinite(Ja)) and np.all(np.isfinite(Jb)) and np.all(np.isfinite(mc))):  # failed walks: nothing to linearize
+        nan = float("nan")
+        return {**{f"{k}{tag}": nan for k in ("mu", "kappa", "g", "mean_cosine") for tag in ("", "_mc")},
+                "weakest": [nan] * 3, "weakest_sigma": nan, "determined": False}
     for tag, var in (("", np.asarray(scene.rel_uncertainty, float) ** 2 + mc**2), ("_mc", mc**2)):
         F = Ja.T @ (Jb / var[:, None])
         w, v = np.linalg.eigh(0.5 * (F + F.T))

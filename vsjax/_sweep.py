@@ -71,7 +71,7 @@ import numpy as np
 from ._devices import run_on_devices
 from ._estimate import forward
 from ._files import replace_atomically
-from ._fit import DEFAULT_START, FitSettings, PointFit, fit_chi2, fit_wavelength
+from ._fit import DEFAULT_START, G_MAX, FitSettings, PointFit, fit_chi2, fit_wavelength
 from ._interface import AbstractFace, Smooth
 from ._objective import PAPER_ANGLES, build_scene, goniometer_for, normal_btdf_rings, shape_unusable
 from ._phase import ghg_g_for_mean_cosine
@@ -249,6 +249,18 @@ def _beyond_end(grid, chi2, noise: float, limits=GAMMA_LIMITS) -> float | None:
     return float(new)
 
 
+# a start where the mean cosine to keep is out of the GHG function's reach at
+# that Gamma (below Gamma 1 its supremum is Gamma / (2 - Gamma), 1/3 at 0.5):
+# near the top of the reachable range
+G_OUT_OF_REACH = 0.98
+
+
+def _g_keeping(mean_cosine, gamma) -> float | None:
+    """The g with this mean cosine at Gamma; None where none has it."""
+    g = float(ghg_g_for_mean_cosine(jnp.asarray(float(mean_cosine)), jnp.asarray(float(gamma))))
+    return g if math.isfinite(g) and abs(g) < G_MAX else None
+
+
 def _repeats(scene, fit, photons, ds, plate, wl, n, settings, front, back) -> list[float]:
     """chi^2 at `fit` on `PROFILE_REPEATS` streams of their own (other keys, the
     same parameters): their scatter is the MC noise of one profile value."""
@@ -265,41 +277,57 @@ def _pooled_sd(samples) -> float:
     return math.sqrt(ss / sum(len(x) - 1 for x in samples))
 
 
-def search_gamma(ds, wl, scene_for, start, settings: FitSettings, n, front, back, grid=GAMMA_GRID, progress=None, warm=False):
+def search_gamma(ds, wl, scene_for, start, settings: FitSettings, n, front, back, grid=GAMMA_GRID, progress=None, warm=False,
+                 done=None, on_point=None):
     """Gamma at wavelength `wl` (see the module docstring); returns (GammaSearch,
     fits).  `warm`: `start` is a neighbour's optimum (every later Gamma is
-    warm-started from the previous one anyway)."""
+    warm-started from the previous one anyway).  `done`: grid values an
+    interrupted run finished, {Gamma: (fit, chi2, repeats, points)}, taken as
+    they are (the later values start from them as they did);
+    `on_point(gamma, fit, chi2, repeats, points)` after each new one."""
     thinnest = thinnest_plate(ds)
     fits, chi2, repeats, points = [], [], [], 0
+    done = done or {}
 
     def fit_at(gamma, cur, warm_start):
         nonlocal points
-        scene = scene_for(gamma)
-        fit = fit_wavelength(scene, gamma, cur, settings, warm=warm_start)
-        if scene.shape is None:  # the paper's criterion
-            c, points = btdf_chi2(ds, thinnest, wl, fit, n, settings, front, back)
-        else:  # the profile of the joint objective (see the module docstring)
-            c, points = fit_chi2(scene, fit, settings.photons)
+        if gamma in done:
+            fit, c, reps, points = done[gamma]
+        else:
+            scene = scene_for(gamma)
+            fit = fit_wavelength(scene, gamma, cur, settings, warm=warm_start)
+            if scene.shape is None:  # the paper's criterion
+                c, points = btdf_chi2(ds, thinnest, wl, fit, n, settings, front, back)
+            else:  # the profile of the joint objective (see the module docstring)
+                c, points = fit_chi2(scene, fit, settings.photons)
+            reps = _repeats(scene, fit, settings.photons, ds, thinnest, wl, n, settings, front, back)
+            if on_point:
+                on_point(gamma, fit, c, reps, points)
         fits.append(fit)
         chi2.append(c)
-        repeats.append(_repeats(scene, fit, settings.photons, ds, thinnest, wl, n, settings, front, back))
+        repeats.append(reps)
         if progress:
-            progress(f"Gamma {gamma:.3g}: chi2 {c:.1f} (on other streams {', '.join(f'{x:.1f}' for x in repeats[-1])})")
+            again = " (fitted before the interruption)" if gamma in done else ""
+            progress(f"Gamma {gamma:.3g}: chi2 {c:.1f} (on other streams {', '.join(f'{x:.1f}' for x in reps)}){again}")
 
     def keeping_mean_cosine(fit, gamma):  # the direction R and T barely feel
-        g = ghg_g_for_mean_cosine(jnp.asarray(fit.mean_cosine), jnp.asarray(gamma))
-        return dict(mu=fit.mu, kappa=fit.kappa, g=float(g))
+        g = _g_keeping(fit.mean_cosine, gamma)
+        return dict(mu=fit.mu, kappa=fit.kappa, g=G_OUT_OF_REACH if g is None else g)
 
     for gamma in grid:
         fit_at(gamma, keeping_mean_cosine(fits[-1], gamma) if fits else dict(start), warm or bool(fits))
-    grid, extended = tuple(grid), []
+    grid, extended, out_of_reach = tuple(grid), [], ""
     for _ in range(EXTEND_STEPS):
         new = _beyond_end(grid, chi2, _pooled_sd(repeats))
         if new is None:
             break
+        edge = fits[int(np.argmin([abs(x - new) for x in grid]))]
+        if _g_keeping(edge.mean_cosine, new) is None:  # no fit there could keep the integrals' mean cosine
+            out_of_reach = (f"; chi^2 still fell towards {new:.3g}, but no GHG function there has the mean cosine "
+                            f"{edge.mean_cosine:.3f} (below Gamma 1 it is at most Gamma / (2 - Gamma))")
+            break
         if progress:
             progress(f"chi2 still falls at the end of the Gamma grid: one step further, to {new:.3g}")
-        edge = fits[int(np.argmin([abs(x - new) for x in grid]))]
         fit_at(new, keeping_mean_cosine(edge, new), True)
         grid, extended = (*grid, new), [*extended, new]
     best, interval, determined, note = _interval_from_parabola(grid, chi2, points, noise := _pooled_sd(repeats))
@@ -315,6 +343,7 @@ def search_gamma(ds, wl, scene_for, start, settings: FitSettings, n, front, back
         best, interval, determined, note = _interval_from_parabola(grid, chi2, points, noise := _pooled_sd(repeats))
     if extended:
         note += f"; the grid was extended to {', '.join(f'{x:.3g}' for x in extended)} (chi^2 still fell at its end)"
+    note += out_of_reach
     return GammaSearch(best, interval, determined, tuple(grid), tuple(chi2), points, note, noise,
                        tuple(map(tuple, repeats))), fits
 
@@ -345,6 +374,9 @@ def _choose(fits: list[PointFit], neighbour: PointFit | None) -> tuple[PointFit,
 
 
 RESULT_VARS = ("mu", "kappa", "g", "gamma", "mean_cosine", "phi", "evaluations", "wall_s")
+# result-file attribute: the finished grid values of a Gamma search still
+# running, so an interruption loses at most the inner fit in progress
+SEARCH_POINTS = "gamma_search_points"
 # linearized standard deviations (`_fit.linearized_uncertainty`), stored as sigma_<key>
 SIGMA_KEYS = ("mu", "kappa", "g", "mean_cosine", "mu_mc", "kappa_mc", "g_mc", "mean_cosine_mc")
 
@@ -399,12 +431,20 @@ def _write_atomic(res, out):
     replace_atomically(out, lambda tmp: res.to_netcdf(tmp, engine="h5netcdf"))
 
 
+def _point_fit(d: dict) -> PointFit:
+    """A PointFit from its `to_dict` (JSON floats round-trip exactly)."""
+    arrays = {k: np.asarray(d[k], float) for k in ("R_T", "T_T", "R_stderr", "T_stderr", "residuals")}
+    return PointFit(**{**d, **arrays})
+
+
 def _load_done(out, digest):
-    """Finished wavelengths of an earlier run with the same data and settings."""
+    """Finished wavelengths of an earlier run with the same data and settings,
+    its Gamma search, and the grid values of searches it left unfinished
+    ({nm: {Gamma: (fit, chi2, repeats, points)}})."""
     import xarray as xr
 
     if out is None or not os.path.exists(out):
-        return {}, None
+        return {}, None, {}
     with xr.open_dataset(out, engine="h5netcdf") as old:
         old = old.load()
     if old.attrs.get("settings_hash") != digest:
@@ -430,7 +470,9 @@ def _load_done(out, digest):
         d = json.loads(gs)
         gamma_search = GammaSearch(**{**d, "interval": tuple(d["interval"]), "grid": tuple(d["grid"]), "chi2": tuple(d["chi2"]),
                                       "repeats": tuple(map(tuple, d.get("repeats", ())))})
-    return done, gamma_search
+    pending = {float(w): {p["gamma"]: (_point_fit(p["fit"]), p["chi2"], p["repeats"], p["points"]) for p in points}
+               for w, points in json.loads(old.attrs.get(SEARCH_POINTS, "{}")).items()}
+    return done, gamma_search, pending
 
 
 def fit_dataset(
@@ -513,10 +555,17 @@ def fit_dataset(
     )
     digest = _settings_hash(ds, record)
     labels_ref = None
-    done, gamma_search = _load_done(out, digest)
+    done, gamma_search, pending = _load_done(out, digest)
     if progress and done:
         progress(f"resuming: {len(done)} of {wl.size} wavelengths already fitted")
     finished = len(done)
+    points = {w: [dict(gamma=gm, fit=f.to_dict(), chi2=c, repeats=list(r), points=k) for gm, (f, c, r, k) in p.items()]
+              for w, p in pending.items()}  # in the file's form, written with every save
+
+    def save():
+        if out is not None:
+            extra = {**(attrs or {}), SEARCH_POINTS: json.dumps({f"{w!r}": p for w, p in points.items()})} if points else attrs
+            _write_atomic(_result_dataset(wl, labels_ref, done, record, digest, gamma_search, extra), out)
 
     def scene_at(w, g_value, shape_plate=None, hg=None):
         return build_scene(
@@ -546,6 +595,12 @@ def fit_dataset(
         searched = []
         if gamma is None and (per_wavelength_gamma or gamma_search is None):
             warm = base if neighbour is None else dict(mu=neighbour.mu, kappa=neighbour.kappa, g=neighbour.g)
+
+            def keep_point(gm, fit, c, reps, k):
+                with lock:
+                    points.setdefault(w, []).append(dict(gamma=gm, fit=fit.to_dict(), chi2=c, repeats=list(reps), points=k))
+                    save()
+
             gs, searched = search_gamma(
                 # one program for every Gamma of the grid (the GHG sampler; its Gamma 1.5 is
                 # HG): the HG sampler at 1.5 compiled programs of its own (measured on the
@@ -553,7 +608,7 @@ def fit_dataset(
                 # compiling saved; GHG costs 4 percent more per evaluation)
                 ds, w, lambda gm: scene_at(w, gm, shape_at(w, search=True), hg=False), warm, settings, n_w, front, back, gamma_grid,
                 progress,
-                warm=neighbour is not None,
+                warm=neighbour is not None, done=pending.get(w), on_point=keep_point,
             )
             if not per_wavelength_gamma:
                 gamma_search = gs
@@ -571,8 +626,8 @@ def fit_dataset(
         warm = [neighbour is not None] * len(starts)
         if searched:  # the search's fit nearest the chosen Gamma, at its mean cosine, replaces the first cold start
             near = min(searched, key=lambda f: abs(f.gamma - g_here))
-            g_near = float(ghg_g_for_mean_cosine(jnp.asarray(near.mean_cosine), jnp.asarray(g_here)))
-            starts[0], warm[0] = dict(mu=near.mu, kappa=near.kappa, g=g_near), True
+            g_near = _g_keeping(near.mean_cosine, g_here)
+            starts[0], warm[0] = dict(mu=near.mu, kappa=near.kappa, g=G_OUT_OF_REACH if g_near is None else g_near), True
         fits = [fit_wavelength(scene, g_here, s, settings, warm=w_) for s, w_ in zip(starts, warm)]
         if neighbour is not None and fits[0].phi > SUSPICIOUS * max(neighbour.phi, 1e-12):
             fits.append(fit_wavelength(scene, g_here, base, settings))
@@ -583,8 +638,8 @@ def fit_dataset(
         with lock:
             done[i] = (fit, meta)
             finished += 1
-            if out is not None:
-                _write_atomic(_result_dataset(wl, labels_ref, done, record, digest, gamma_search, attrs), out)
+            points.pop(w, None)  # its search is in the result now
+            save()
         if progress:
             progress(f"{w:g} nm: mu {fit.mu:.4g} kappa {fit.kappa:.3g} g {fit.g:.4f} Phi {fit.phi:.2e} ({fit.wall_s:.1f} s)")
         if on_wavelength:
