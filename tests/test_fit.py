@@ -299,64 +299,57 @@ def test_gamma_search_on_thin_plates_finds_gamma():
     assert float(res["gamma"].values[0]) == gs["gamma"]
 
 
-def test_resume_skips_finished_wavelengths_and_ends_identically(sphere_data, tmp_path):
-    kw = dict(gamma=1.5, settings=SMALL, central_starts=1, wavelengths=[560.0, 580.0])
-    full = fit_dataset(sphere_data, out=str(tmp_path / "full.nc"), **kw)
-    out = str(tmp_path / "part.nc")
-
-    def stop_after_first(k, nm):
-        raise KeyboardInterrupt
-
-    with pytest.raises(KeyboardInterrupt):
-        fit_dataset(sphere_data, out=out, on_wavelength=stop_after_first, **kw)
-    part = vsjax._sweep._load_done(out, full.attrs["settings_hash"])[0]
-    assert len(part) == 1
-    log = []
-    resumed = fit_dataset(sphere_data, out=out, progress=log.append, **kw)
-    assert any("resuming: 1 of 2" in m for m in log)
-    assert sum(" nm: mu " in m for m in log) == 1  # only the unfinished one
-    for k in ("mu", "kappa", "g", "phi"):
-        np.testing.assert_array_equal(resumed[k].values, full[k].values)
-    assert bool(resumed["done"].all())
-
-
-def test_resume_keeps_the_gamma_search_points_finished_before_an_interruption(sphere_data, tmp_path, monkeypatch):
-    """A run interrupted inside the Gamma search (after two of its inner fits)
-    resumes without refitting those two, and ends where an uninterrupted run
-    ends: the same search (grid, chi^2, interval) and the same fit."""
+def test_resume_after_interruptions_in_the_gamma_search_and_between_wavelengths(sphere_data, tmp_path, monkeypatch):
+    """A run interrupted inside the Gamma search (after two of its inner fits),
+    resumed and interrupted again after its first wavelength, then resumed to
+    the end: no finished grid value or wavelength is fitted again, and the
+    result is an uninterrupted run's (the same search, the same fits)."""
     from vsjax import _sweep
 
-    kw = dict(settings=dataclasses.replace(SMALL, photons=500, photons_start=250), central_starts=1, wavelengths=[560.0],
-              gamma_grid=(1.5, 2.5, 3.5))
-    calls = []
+    kw = dict(settings=dataclasses.replace(SMALL, photons=500, photons_start=250), central_starts=1,
+              wavelengths=[560.0, 580.0], gamma_grid=(1.5, 2.5, 3.5))
+    calls, stop = [], dict(at=None)
     inner = _sweep.fit_wavelength
 
-    def counted(*a, **k):
-        if len(calls) == stop_at:
+    def counted(*a, **k):  # fit_wavelength(scene, gamma, ...), interrupted at call `stop["at"]`
+        if len(calls) == stop["at"]:
             raise KeyboardInterrupt
         calls.append(a[1])
         return inner(*a, **k)
 
+    def stop_after_first(k, nm):
+        raise KeyboardInterrupt
+
     monkeypatch.setattr(_sweep, "fit_wavelength", counted)
-    stop_at = None
     full = fit_dataset(sphere_data, out=str(tmp_path / "full.nc"), **kw)
     full_calls, out = list(calls), str(tmp_path / "part.nc")
+    digest = full.attrs["settings_hash"]
+    # 1. inside the search, after its first two grid values
     calls.clear()
-    stop_at = 2
+    stop["at"] = 2
     with pytest.raises(KeyboardInterrupt):
         fit_dataset(sphere_data, out=out, **kw)
     assert calls == [1.5, 2.5]
-    done, gs, pending = _sweep._load_done(out, full.attrs["settings_hash"])
+    done, gs, pending = _sweep._load_done(out, digest)
     assert not done and gs is None and sorted(pending[560.0]) == [1.5, 2.5]
+    # 2. resumed: the third grid value and the 560 nm fit, then stopped
     calls.clear()
-    stop_at, log = None, []
-    resumed = fit_dataset(sphere_data, out=out, progress=log.append, **kw)
-    assert calls == full_calls[2:], (calls, full_calls)  # the search's last value, then the central fit
+    stop["at"], log = None, []
+    with pytest.raises(KeyboardInterrupt):
+        fit_dataset(sphere_data, out=out, progress=log.append, on_wavelength=stop_after_first, **kw)
+    assert calls == full_calls[2:4], (calls, full_calls)
     assert sum("fitted before the interruption" in m for m in log) == 2
+    done, gs, pending = _sweep._load_done(out, digest)
+    assert list(done) == [0] and gs is not None and not pending  # 560 nm (index 0 of 560, 580) and its search
+    # 3. resumed to the end: only 580 nm
+    calls.clear()
+    log = []
+    resumed = fit_dataset(sphere_data, out=out, progress=log.append, **kw)
+    assert calls == full_calls[4:] and any("resuming: 1 of 2" in m for m in log), (calls, full_calls)
     assert resumed.attrs["gamma_search"] == full.attrs["gamma_search"]
     for k in ("mu", "kappa", "g", "gamma", "phi"):
         np.testing.assert_array_equal(resumed[k].values, full[k].values)
-    assert _sweep.SEARCH_POINTS not in resumed.attrs  # the finished search lives in gamma_search
+    assert bool(resumed["done"].all()) and _sweep.SEARCH_POINTS not in resumed.attrs
 
 
 def test_resume_refuses_other_settings(sphere_data, tmp_path):

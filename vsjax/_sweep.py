@@ -21,7 +21,8 @@ per wavelength), written to `out` after every wavelength and resumed from it.
    determined only if nearly all redraws still curve upwards with the vertex
    inside the grid, and the interval widens by the vertices' spread.  Where
    chi^2 still falls at an end of the grid (beyond its noise), the grid grows
-   a step that way first (`EXTEND_STEPS`, within `GAMMA_LIMITS`).  If the
+   a step that way first (`EXTEND_STEPS`, within `GAMMA_LIMITS`, and only
+   where some GHG function has the fitted mean cosine).  If the
    parabola does not open upwards, or the noise could flatten it, or the
    interval reaches the ends of the grid, the data do not pin Gamma: the
    result says so (`gamma_determined = False`, the interval is the whole grid)
@@ -48,8 +49,10 @@ per wavelength), written to `out` after every wavelength and resumed from it.
 3. Resumption: the result file carries a hash of the data and settings; a rerun
    with the same ones skips the finished wavelengths (their stored values also
    seed the warm starts, so the resumed run ends where an uninterrupted one
-   would).  The file is replaced atomically after each wavelength, so an
-   interruption loses at most the wavelength being fitted.
+   would).  The file is replaced atomically after each wavelength and after
+   each inner fit of a Gamma search (its finished grid values, `SEARCH_POINTS`,
+   taken as they are on resumption), so an interruption loses at most one
+   inner fit.
 """
 
 from __future__ import annotations
