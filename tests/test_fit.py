@@ -331,7 +331,7 @@ def test_resume_after_interruptions_in_the_gamma_search_and_between_wavelengths(
         fit_dataset(sphere_data, out=out, **kw)
     assert calls == [1.5, 2.5]
     done, gs, pending = _sweep._load_done(out, digest)
-    assert not done and gs is None and sorted(pending[560.0]) == [1.5, 2.5]
+    assert not done and gs is None and [p["gamma"] for p in pending[560.0]] == [1.5, 2.5]
     # 2. resumed: the third grid value and the 560 nm fit, then stopped
     calls.clear()
     stop["at"], log = None, []

@@ -443,7 +443,7 @@ def _point_fit(d: dict) -> PointFit:
 def _load_done(out, digest):
     """Finished wavelengths of an earlier run with the same data and settings,
     its Gamma search, and the grid values of searches it left unfinished
-    ({nm: {Gamma: (fit, chi2, repeats, points)}})."""
+    ({nm: [{gamma, fit (`PointFit.to_dict`), chi2, repeats, points}]})."""
     import xarray as xr
 
     if out is None or not os.path.exists(out):
@@ -473,9 +473,8 @@ def _load_done(out, digest):
         d = json.loads(gs)
         gamma_search = GammaSearch(**{**d, "interval": tuple(d["interval"]), "grid": tuple(d["grid"]), "chi2": tuple(d["chi2"]),
                                       "repeats": tuple(map(tuple, d.get("repeats", ())))})
-    pending = {float(w): {p["gamma"]: (_point_fit(p["fit"]), p["chi2"], p["repeats"], p["points"]) for p in points}
-               for w, points in json.loads(old.attrs.get(SEARCH_POINTS, "{}")).items()}
-    return done, gamma_search, pending
+    search_points = {float(w): p for w, p in json.loads(old.attrs.get(SEARCH_POINTS, "{}")).items()}
+    return done, gamma_search, search_points
 
 
 def fit_dataset(
@@ -558,16 +557,16 @@ def fit_dataset(
     )
     digest = _settings_hash(ds, record)
     labels_ref = None
-    done, gamma_search, pending = _load_done(out, digest)
+    done, gamma_search, search_points = _load_done(out, digest)
     if progress and done:
         progress(f"resuming: {len(done)} of {wl.size} wavelengths already fitted")
     finished = len(done)
-    points = {w: [dict(gamma=gm, fit=f.to_dict(), chi2=c, repeats=list(r), points=k) for gm, (f, c, r, k) in p.items()]
-              for w, p in pending.items()}  # in the file's form, written with every save
 
-    def save():
+    def save():  # the result file, with the grid values of searches not finished
         if out is not None:
-            extra = {**(attrs or {}), SEARCH_POINTS: json.dumps({f"{w!r}": p for w, p in points.items()})} if points else attrs
+            extra = dict(attrs or {})
+            if search_points:
+                extra[SEARCH_POINTS] = json.dumps({f"{w!r}": p for w, p in search_points.items()})
             _write_atomic(_result_dataset(wl, labels_ref, done, record, digest, gamma_search, extra), out)
 
     def scene_at(w, g_value, shape_plate=None, hg=None):
@@ -601,8 +600,10 @@ def fit_dataset(
 
             def keep_point(gm, fit, c, reps, k):
                 with lock:
-                    points.setdefault(w, []).append(dict(gamma=gm, fit=fit.to_dict(), chi2=c, repeats=list(reps), points=k))
+                    search_points.setdefault(w, []).append(dict(gamma=gm, fit=fit.to_dict(), chi2=c, repeats=list(reps), points=k))
                     save()
+
+            saved = {p["gamma"]: (_point_fit(p["fit"]), p["chi2"], p["repeats"], p["points"]) for p in search_points.get(w, [])}
 
             gs, searched = search_gamma(
                 # one program for every Gamma of the grid (the GHG sampler; its Gamma 1.5 is
@@ -611,7 +612,7 @@ def fit_dataset(
                 # compiling saved; GHG costs 4 percent more per evaluation)
                 ds, w, lambda gm: scene_at(w, gm, shape_at(w, search=True), hg=False), warm, settings, n_w, front, back, gamma_grid,
                 progress,
-                warm=neighbour is not None, done=pending.get(w), on_point=keep_point,
+                warm=neighbour is not None, done=saved, on_point=keep_point,
             )
             if not per_wavelength_gamma:
                 gamma_search = gs
@@ -641,7 +642,7 @@ def fit_dataset(
         with lock:
             done[i] = (fit, meta)
             finished += 1
-            points.pop(w, None)  # its search is in the result now
+            search_points.pop(w, None)  # its search is in the result now
             save()
         if progress:
             progress(f"{w:g} nm: mu {fit.mu:.4g} kappa {fit.kappa:.3g} g {fit.g:.4f} Phi {fit.phi:.2e} ({fit.wall_s:.1f} s)")
