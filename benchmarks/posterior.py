@@ -27,7 +27,7 @@ import numpy as np
 import vsjax
 from vsjax._fit import FIT_PRESETS, fit_wavelength
 from vsjax._objective import build_scene
-from vsjax._posterior import SAMPLE_PRESETS, Likelihood, Prior, log_posterior
+from vsjax._posterior import SAMPLE_PRESETS, Likelihood, Prior, _lp_function
 from vsjax._sampling import sample_wavelength
 from vsjax.data import default_dataset_path
 from vsjax.data.make_default import RELIEF_ALPHA
@@ -37,14 +37,16 @@ NAMES = ("mu", "kappa", "g", "gamma", "mean_cosine")
 
 
 def throughput(emu, like, prior, walkers: int, calls: int = 200) -> float:
+    """Walker-evaluations per second of the function emcee calls (`_lp_function`:
+    free coordinates in, log posterior out, one compiled call)."""
     lo, hi = prior.bounds()
     rng = np.random.default_rng(0)
-    x = jnp.asarray(lo + rng.uniform(size=(walkers, 4)) * (hi - lo))
-    b = jnp.asarray(lo), jnp.asarray(hi)
-    log_posterior(emu, like, *b, x).block_until_ready()
+    x = (lo + rng.uniform(size=(walkers, 4)) * (hi - lo))[:, prior.free]
+    lp = _lp_function(emu, like, prior)
+    lp(x)
     t0 = time.perf_counter()
     for _ in range(calls):
-        np.asarray(log_posterior(emu, like, *b, x))
+        lp(x)
     return walkers * calls / (time.perf_counter() - t0)
 
 
