@@ -330,7 +330,7 @@ def _linearize(scene, gamma, photons, theta, kappa, profile: bool):
     z = jnp.log(kappa) - jnp.log1p(-kappa)
     at_z = lambda dz: rel(model_values(scene, tally, 1 / (1 + jnp.exp(-(z + dz)))))
     dk = (at_z(_KAPPA_STEP) - at_z(-_KAPPA_STEP)) / (2 * _KAPPA_STEP)
-    v = jax.vmap(lambda i: rel(model_values(scene, jax.tree_util.tree_map(lambda x: x[i], tallies), kappa)))(jnp.arange(1, 9))
+    v = jax.vmap(lambda t: rel(model_values(scene, t, kappa)))(jax.tree_util.tree_map(lambda x: x[1:], tallies))
 
     def jacobian(v):  # v: the four sides' values (+mu, +g, -mu, -g)
         return jnp.stack([(v[0] - v[2]) / (2 * h), dk, (v[1] - v[3]) / (2 * h)], axis=1)
