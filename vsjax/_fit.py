@@ -47,7 +47,7 @@ import optimistix as optx
 
 from ._devices import check_devices
 from ._objective import (
-    SHAPE_PHOTONS, Scene, joint_chi2, joint_residuals, model_values, phi, profile_kappa, residuals, scene_step_cap, scene_tally,
+    SHAPE_PHOTONS, Scene, joint_terms, model_values, phi, profile_kappa, residuals, scene_step_cap, scene_tally,
 )
 from ._phase import ghg_mean_cosine
 from ._slab import check_count, check_range
@@ -204,7 +204,7 @@ def _objective(theta, args):
     tally = scene_tally(scene, mu, g, gamma, photons)
     if method != "nelder-mead":
         kappa, _ = profile_kappa(scene, tally)
-    r = joint_residuals(scene, tally, mu, kappa, g, gamma, photons)
+    r, _ = joint_terms(scene, tally, mu, kappa, g, gamma, photons)
     f = jnp.sum(r * r)
     return jnp.where(jnp.isfinite(f), f, jnp.inf), kappa
 
@@ -242,51 +242,91 @@ def _nelder_mead(scene, gamma, photons, theta0, step, settings, rtol):
     return nelder_mead(_objective, args, theta0, step, rtol, settings.max_steps)
 
 
+# ----------------------------------------------------------------------------
+# Walks at points (log mu, atanh g): one compiled program per scene
+
+# points per call of `_points`: Gauss-Newton's centre and its two secant points
+POINTS_PER_CALL = 3
+
+
 @eqx.filter_jit
-def _evaluate(scene, mu, kappa, g, gamma, photons, profile: bool):
-    tally = scene_tally(scene, mu, g, gamma, photons)
-    if profile:
-        kappa, _ = profile_kappa(scene, tally)
+def _points(scene, gamma, thetas, keys, counts, shape, kappas, profile):
+    """At each point theta = (log mu, atanh g), with its own key and photon
+    count: the walks' tally, kappa (profiled from them where `profile`, else
+    the given one), the joint residuals and their chi^2 (`joint_terms`; the
+    shape's walks only where `shape`, else they follow no photons and its terms
+    are NaN).  Every walk of a fit goes through this one program: a second
+    program with its own copy of the walk cost 7-15 s more of compiling on
+    rough faces."""
+
+    def one(a):
+        theta, key, count, with_shape, kappa, prof = a
+        s = eqx.tree_at(lambda s: s.key, scene, key)
+        mu, _, g = _params(theta, "profile")
+        tally = scene_tally(s, mu, g, gamma, count)
+        profiled, _ = profile_kappa(s, tally)
+        kappa = jnp.where(prof, profiled, kappa.astype(profiled.dtype))
+        r, chi2 = joint_terms(s, tally, mu, kappa, g, gamma, jnp.where(with_shape, count, 0))
+        return tally, kappa, r, chi2
+
+    return jax.lax.map(one, (thetas, keys, counts, shape, kappas, profile))
+
+
+def walk_points(scene: Scene, gamma, thetas, photons, keys=None, kappa=None, shape: bool = True):
+    """`_points` at any number of points, in calls of `POINTS_PER_CALL` (the
+    last padded with walks of no photons, which cost nothing).  `photons` and
+    `kappa` per point or one for all; `keys` per point (default the scene's);
+    `kappa=None` profiles it.  Returns (tallies, kappas, residuals, chi2), the
+    leading axis the points'."""
+    thetas = np.atleast_2d(np.asarray(thetas, float))
+    m = len(thetas)
+    keys = [scene.key] * m if keys is None else list(keys)
+    pad = -m % POINTS_PER_CALL
+    thetas = np.concatenate([thetas, np.repeat(thetas[-1:], pad, axis=0)])
+    keys = jnp.stack(keys + [keys[-1]] * pad)
+    counts = np.concatenate([np.broadcast_to(np.asarray(photons, np.int32), (m,)), np.zeros(pad, np.int32)])
+    kappas = np.broadcast_to(np.asarray(0.5 if kappa is None else kappa, float), (m + pad,))
+    profile = np.full(m + pad, kappa is None)
+    shapes = np.full(m + pad, bool(shape))
+    g_ = jnp.asarray(gamma, float)
+    calls = [
+        _points(scene, g_, *(jnp.asarray(x[i:i + POINTS_PER_CALL]) for x in (thetas, keys, counts, shapes, kappas, profile)))
+        for i in range(0, m + pad, POINTS_PER_CALL)
+    ]
+    return jax.tree_util.tree_map(lambda *x: jnp.concatenate(x)[:m], *calls)
+
+
+@eqx.filter_jit
+def _values(scene, tally, kappa):
     R, T, Rs, Ts = model_values(scene, tally, kappa)
-    return kappa, R, T, Rs, Ts, phi(scene, R, T), residuals(scene, R, T)
-
-
-@eqx.filter_jit
-def _joint_chi2(scene, mu, kappa, g, gamma, photons):
-    return joint_chi2(scene, scene_tally(scene, mu, g, gamma, photons), mu, kappa, g, gamma, photons)
-
-
-def fit_chi2(scene: Scene, fit: "PointFit", photons: int) -> tuple[float, int]:
-    """chi^2 of the scene's joint residuals at a fit (`_objective.joint_chi2`),
-    and the number of residuals."""
-    c = _joint_chi2(scene, *(jnp.asarray(getattr(fit, k)) for k in ("mu", "kappa", "g")), jnp.asarray(fit.gamma),
-                    jnp.asarray(photons, jnp.int32))
-    return float(c), 2 * len(scene.labels) + (0 if scene.shape is None else int(scene.shape.f_E.size))
+    return R, T, Rs, Ts, phi(scene, R, T), residuals(scene, R, T)
 
 
 def evaluate(scene: Scene, mu, kappa, g, gamma, photons):
-    """(kappa, R_T, T_T, R_stderr, T_stderr, Phi, residuals) at given parameters,
-    one compiled call; `kappa=None` profiles it from the same walks."""
-    out = _evaluate(
-        scene, jnp.asarray(mu), jnp.asarray(0.0 if kappa is None else kappa), jnp.asarray(g),
-        jnp.asarray(gamma, float), jnp.asarray(photons, jnp.int32), kappa is None,
-    )
-    kappa, R, T, Rs, Ts, f, r = (np.asarray(x, float) for x in out)
-    return float(kappa), R, T, Rs, Ts, float(f), r
+    """(kappa, R_T, T_T, R_stderr, T_stderr, Phi, residuals) at given parameters;
+    `kappa=None` profiles it from the same walks."""
+    theta = _to_theta(mu, 0.5, g, "profile")
+    tally, kappas, _, _ = walk_points(scene, gamma, theta, photons, kappa=kappa, shape=False)
+    tally = jax.tree_util.tree_map(lambda x: x[0], tally)
+    out = _values(scene, tally, kappas[0])
+    return (float(kappas[0]), *(np.asarray(x, float) for x in out[:4]), float(out[4]), np.asarray(out[5], float))
 
 
-@eqx.filter_jit
+def fit_chi2(scene: Scene, fit: "PointFit", photons: int, streams=(None,)) -> tuple[list[float], int]:
+    """chi^2 of the scene's joint residuals (`_objective.joint_terms`) at a fit,
+    on each of `streams` (None: the scene's key; s: the key folded with s),
+    and the number of residuals."""
+    keys = [scene.key if s is None else jax.random.fold_in(scene.key, s) for s in streams]
+    theta = _to_theta(fit.mu, fit.kappa, fit.g, "profile")
+    *_, chi2 = walk_points(scene, fit.gamma, [theta] * len(keys), photons, keys=keys, kappa=fit.kappa)
+    return [float(c) for c in chi2], 2 * len(scene.labels) + (0 if scene.shape is None else int(scene.shape.f_E.size))
+
+
 def _profiled_points(scene, gamma, photons, thetas):
-    """Residual vectors, profiled kappas and Phi at several (log mu, atanh g)."""
-
-    def one(theta):
-        mu, _, g = _params(theta, "profile")
-        tally = scene_tally(scene, mu, g, gamma, photons)
-        kappa, _ = profile_kappa(scene, tally)
-        return joint_residuals(scene, tally, mu, kappa, g, gamma, photons), kappa
-
-    r, kappa = jax.lax.map(one, thetas)
-    return r, kappa, jnp.sum(r * r, axis=1)
+    """Residual vectors and Phi at several (log mu, atanh g), kappa profiled."""
+    _, _, r, _ = walk_points(scene, gamma, thetas, photons)
+    r = np.asarray(r, float)
+    return r, np.sum(r * r, axis=1)
 
 
 # central-difference step of the Jacobian in log mu and atanh g: the weakest
@@ -299,33 +339,13 @@ _KAPPA_STEP = 0.05  # in logit kappa; exact up to rounding (the same counts)
 
 
 @eqx.filter_jit
-def _linearize(scene, gamma, photons, theta, kappa, profile: bool):
-    """At theta = (log mu, atanh g): kappa (profiled from the walks there, or the
-    given one), (R, T, R_stderr, T_stderr), and two independent estimates of
-    the Jacobian (2C, 3) of R/R_E, T/T_E in (log mu, logit kappa, atanh g) at
-    that kappa: central differences of `UNCERTAINTY_STEP` from half the photons
-    each, with two different keys (so the four side walks cost two full ones),
-    and exact differences in kappa.  The nine walks (the centre, four sides per
-    key) are one mapped call, so the program holds one copy of the walk
-    (compiling three cost two walk compilations more, 5-10 s each on rough faces)."""
+def _jacobians(scene, tallies, kappa):
+    """(R, T, R_stderr, T_stderr) of the first tally, and the two Jacobians of
+    `_linearized` from the other eight."""
     h = UNCERTAINTY_STEP
-    sides = theta[None, :] + h * jnp.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]], theta.dtype)
-    thetas = jnp.concatenate([theta[None, :], sides, sides])
-    keys = jnp.stack([scene.key] * 5 + [jax.random.fold_in(scene.key, 1)] * 4)
-    half = jnp.maximum(photons // 2, 1)
-    counts = jnp.concatenate([photons[None], jnp.full((8,), half)])
-
-    def one(a):
-        t, key, count = a
-        m, _, gg = _params(t, "profile")
-        return scene_tally(eqx.tree_at(lambda s: s.key, scene, key), m, gg, gamma, count)
-
-    tallies = jax.lax.map(one, (thetas, keys, counts))
-    tally = jax.tree_util.tree_map(lambda x: x[0], tallies)
-    if profile:
-        kappa, _ = profile_kappa(scene, tally)
     E = jnp.concatenate([scene.R_E, scene.T_E])
     rel = lambda v: jnp.concatenate([v[0], v[1]]).astype(E.dtype) / E
+    tally = jax.tree_util.tree_map(lambda x: x[0], tallies)
     centre = model_values(scene, tally, kappa)
     z = jnp.log(kappa) - jnp.log1p(-kappa)
     at_z = lambda dz: rel(model_values(scene, tally, 1 / (1 + jnp.exp(-(z + dz)))))
@@ -335,16 +355,26 @@ def _linearize(scene, gamma, photons, theta, kappa, profile: bool):
     def jacobian(v):  # v: the four sides' values (+mu, +g, -mu, -g)
         return jnp.stack([(v[0] - v[2]) / (2 * h), dk, (v[1] - v[3]) / (2 * h)], axis=1)
 
-    return kappa, centre, jacobian(v[:4]), jacobian(v[4:])
+    return centre, jacobian(v[:4]), jacobian(v[4:])
 
 
 def _linearized(scene, gamma, photons, theta, kappa=None):
-    out = _linearize(
-        scene, jnp.asarray(gamma, float), jnp.asarray(photons, jnp.int32), jnp.asarray(theta, float),
-        jnp.asarray(0.5 if kappa is None else kappa), kappa is None,
-    )
-    kappa, centre, Ja, Jb = jax.tree_util.tree_map(lambda x: np.asarray(x, float), out)
-    return float(kappa), tuple(centre), (Ja, Jb)
+    """At theta = (log mu, atanh g): kappa (profiled from the walks there, or the
+    given one), (R, T, R_stderr, T_stderr), and two independent estimates of
+    the Jacobian (2C, 3) of R/R_E, T/T_E in (log mu, logit kappa, atanh g) at
+    that kappa: central differences of `UNCERTAINTY_STEP` from half the photons
+    each, with two different keys (so the four side walks cost two full ones),
+    and exact differences in kappa.  No shape walks: the Jacobian is the
+    integrals'."""
+    h = UNCERTAINTY_STEP
+    sides = np.asarray(theta, float)[None, :] + h * np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])
+    thetas = np.concatenate([np.asarray(theta, float)[None, :], sides, sides])
+    keys = [scene.key] * 5 + [jax.random.fold_in(scene.key, 1)] * 4
+    counts = [photons] + [max(photons // 2, 1)] * 8
+    # the sides' own kappas are not used: their values are taken at the centre's
+    tallies, kappas, _, _ = walk_points(scene, gamma, thetas, counts, keys=keys, kappa=kappa, shape=False)
+    centre, Ja, Jb = _jacobians(scene, tallies, kappas[0])
+    return float(kappas[0]), tuple(np.asarray(x, float) for x in centre), (np.asarray(Ja, float), np.asarray(Jb, float))
 
 
 def _gauss_newton(scene, gamma, photons, theta, settings, max_iterations=10):
@@ -360,12 +390,11 @@ def _gauss_newton(scene, gamma, photons, theta, settings, max_iterations=10):
     surface where a simplex stalls in a jitter pit; steps are not required to
     lower Phi (a comparison of nearby points is jitter-dominated) but are
     limited to `_MAX_STEP`.  Returns (theta, Phi, evaluations, converged)."""
-    g_, p_ = jnp.asarray(gamma, float), jnp.asarray(photons, jnp.int32)
     evaluations, best, stale = 0, (math.inf, theta), 0
     for _ in range(max_iterations):
         pts = np.stack([theta, theta + FD_STEP * np.eye(2)[0], theta + FD_STEP * np.eye(2)[1]])
-        r, _, f = _profiled_points(scene, g_, p_, jnp.asarray(pts))
-        r, f0 = np.asarray(r, float), float(f[0])
+        r, f = _profiled_points(scene, gamma, photons, pts)
+        f0 = float(f[0])
         evaluations += 3
         # at the noise floor the iterates wander in the jitter: keep the best
         # point seen and stop once two iterations in a row have not improved it
@@ -410,17 +439,15 @@ def _along_valley(scene, gamma, photons, theta, f0, J, Rs, Ts, kappa):
     if not np.linalg.norm(d) >= 0.3:  # the weak direction is kappa's own (or the walks failed)
         return None, 0
     d = d / np.linalg.norm(d)
-    g_, p_ = jnp.asarray(gamma, float), jnp.asarray(photons, jnp.int32)
-    # three points per call: the compiled shape of Gauss-Newton's calls
-    lo, hi = (np.asarray(_profiled_points(scene, g_, p_, jnp.asarray(theta + row[:, None] * d))[2], float)
-              for row in _VALLEY_OFFSETS)
-    t = np.concatenate([_VALLEY_OFFSETS[0], [0.0], _VALLEY_OFFSETS[1]])
-    a, b, _ = np.polyfit(t, np.concatenate([lo, [f0], hi]), 2)
+    lo, hi = _VALLEY_OFFSETS
+    f_lo_hi = _profiled_points(scene, gamma, photons, theta + np.concatenate([lo, hi])[:, None] * d)[1]
+    t = np.concatenate([lo, [0.0], hi])
+    a, b, _ = np.polyfit(t, np.concatenate([f_lo_hi[:3], [f0], f_lo_hi[3:]]), 2)
     if not a > 0:
         return None, 6
     tv = float(np.clip(-b / (2 * a), t[0], t[-1]))
     pts = theta + np.array([tv - 0.05, tv, tv + 0.05])[:, None] * d
-    fv = np.asarray(_profiled_points(scene, g_, p_, jnp.asarray(pts))[2], float)
+    fv = _profiled_points(scene, gamma, photons, pts)[1]
     i = int(np.argmin(fv))
     return (pts[i] if fv[i] < f0 else None), 9
 
@@ -560,7 +587,7 @@ def linearized_uncertainty(scene: Scene, mu, kappa, g, gamma, photons) -> dict:
     (model's relative MC standard error)^2: cov = (J^T S^-1 J)^-1.  Also the part
     due to the model's MC noise alone (`*_mc`) and the direction in (log mu,
     logit kappa, atanh g) the data pin least (`weakest`, `weakest_sigma`).
-    The Jacobian of `_linearize` (5 walks).  A linearisation: the posterior
+    The Jacobian of `_linearized` (9 walks, 5 walks' cost).  A linearisation: the posterior
     sampler gives the real thing."""
     kappa = min(max(kappa, 1e-7), 1 - 1e-7)
     theta = np.array([math.log(mu), math.atanh(g)])
@@ -570,7 +597,7 @@ def linearized_uncertainty(scene: Scene, mu, kappa, g, gamma, photons) -> dict:
 
 def _finish(scene, gamma, theta, values, J, status, evaluations, stages, t0) -> PointFit:
     """The PointFit at theta = (log mu, atanh g) from its values (kappa, R, T,
-    R_stderr, T_stderr, Phi, residuals) and the Jacobian there (`_linearize`)."""
+    R_stderr, T_stderr, Phi, residuals) and the Jacobian there (`_linearized`)."""
     kappa, R, T, Rs, Ts, f, r = values
     mu, g = math.exp(theta[0]), float(np.clip(math.tanh(theta[1]), -G_MAX, G_MAX))
     if not np.isfinite(f):

@@ -22,8 +22,8 @@ Protocol
   so the search over (mu, g) is two-dimensional and kappa is almost free.
 - A joint fit (`build_scene(shape_plate=p)`, `Shape`): plate p's
   normal-incidence BTDF, as theta-ring means with the paper's scale factor
-  profiled out, joins the residual vector (`joint_residuals`: the integrals',
-  then one per ring) and the chi^2 of the Gamma search (`joint_chi2`).  Phi
+  profiled out, joins the residual vector (`joint_terms`: the integrals',
+  then one per ring) and the chi^2 of the Gamma search.  Phi
   itself stays the paper's (integrals only), so it compares across scenes.
 
 Sources of R_E, T_E (``source``):
@@ -210,29 +210,21 @@ def residuals(scene: Scene, R_T, T_T) -> Array:
     return jnp.concatenate([s * (R_T.astype(dt) / scene.R_E - 1), s * (T_T.astype(dt) / scene.T_E - 1)])
 
 
-def joint_residuals(scene: Scene, tally: WalkTally, mu, kappa, g, gamma, photons) -> Array:
-    """The integrals' residuals (`residuals`), then the shape's where the scene
-    has one (`shape_residuals`)."""
-    R, T, _, _ = model_values(scene, tally, kappa)
-    r = residuals(scene, R, T)
-    if scene.shape is None:
-        return r
-    f, _ = shape_rings(scene, mu, g, gamma, kappa, photons)
-    return jnp.concatenate([r, shape_residuals(scene.shape, f).astype(r.dtype)])
-
-
-def joint_chi2(scene: Scene, tally: WalkTally, mu, kappa, g, gamma, photons) -> Array:
-    """chi^2 of the joint residuals (`joint_residuals`), each over its declared
-    relative uncertainty and the model's relative MC error in quadrature."""
+def joint_terms(scene: Scene, tally: WalkTally, mu, kappa, g, gamma, photons) -> tuple[Array, Array]:
+    """(joint residuals, their chi^2).  The residuals: the integrals'
+    (`residuals`), then the shape's where the scene has one
+    (`shape_residuals`, from `photons` x SHAPE_PHOTONS walks).  chi^2: each over
+    its declared relative uncertainty and the model's relative MC error in
+    quadrature."""
     R, T, Rs, Ts = model_values(scene, tally, kappa)
     r = residuals(scene, R, T)
     mc = jnp.concatenate([Rs / R, Ts / T]).astype(r.dtype)
     chi2 = jnp.sum(r * r / (scene.rel_uncertainty**2 + mc**2))
     if scene.shape is None:
-        return chi2
+        return r, chi2
     f, err = shape_rings(scene, mu, g, gamma, kappa, photons)
     rs = shape_residuals(scene.shape, f)
-    return chi2 + jnp.sum(rs * rs / (scene.shape.rel**2 + (err / f) ** 2))
+    return jnp.concatenate([r, rs.astype(r.dtype)]), chi2 + jnp.sum(rs * rs / (scene.shape.rel**2 + (err / f) ** 2))
 
 
 def phi(scene: Scene, R_T, T_T) -> Array:

@@ -31,7 +31,7 @@ per wavelength), written to `out` after every wavelength and resumed from it.
    when that plate is optically thin, `JOINT_MAX_TAU`) that plate's BTDF shape
    also joins the inner fits, where it was measured (`_objective.Shape`),
    and the chi^2 on the Gamma grid is that of the joint residuals (integrals
-   and rings, `_objective.joint_chi2`) at each inner optimum: the profile of
+   and rings, `_objective.joint_terms`) at each inner optimum: the profile of
    the objective the inner fits minimise.  Why: the integrals alone leave a
    valley in (mu, g) along which the fits wander, and on a thin plate that
    moves the BTDF shape more than Gamma does (measured: Gamma 2.77 for 2.4);
@@ -66,7 +66,6 @@ import threading
 import time
 from collections.abc import Callable
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -264,14 +263,17 @@ def _g_keeping(mean_cosine, gamma) -> float | None:
     return g if math.isfinite(g) and abs(g) < G_MAX else None
 
 
-def _repeats(scene, fit, photons, ds, plate, wl, n, settings, front, back) -> list[float]:
-    """chi^2 at `fit` on `PROFILE_REPEATS` streams of their own (other keys, the
-    same parameters): their scatter is the MC noise of one profile value."""
-    if scene.shape is None:
-        return [btdf_chi2(ds, plate, wl, fit, n, dataclasses.replace(settings, seed=settings.seed + PROFILE_STREAM + r),
-                          front, back)[0] for r in range(PROFILE_REPEATS)]
-    return [fit_chi2(eqx.tree_at(lambda s: s.key, scene, jax.random.fold_in(scene.key, PROFILE_STREAM + r)), fit, photons)[0]
-            for r in range(PROFILE_REPEATS)]
+def _profile_value(scene, fit, photons, ds, plate, wl, n, settings, front, back) -> tuple[float, list[float], int]:
+    """The chi^2 of the Gamma profile at `fit`, the same on `PROFILE_REPEATS`
+    streams of their own (other keys, the same parameters: their scatter is the
+    MC noise of one profile value), and the number of residuals."""
+    if scene.shape is None:  # the paper's criterion
+        c, points = btdf_chi2(ds, plate, wl, fit, n, settings, front, back)
+        return c, [btdf_chi2(ds, plate, wl, fit, n, dataclasses.replace(settings, seed=settings.seed + PROFILE_STREAM + r),
+                             front, back)[0] for r in range(PROFILE_REPEATS)], points
+    # the profile of the joint objective (see the module docstring)
+    (c, *reps), points = fit_chi2(scene, fit, photons, streams=(None, *(PROFILE_STREAM + r for r in range(PROFILE_REPEATS))))
+    return c, reps, points
 
 
 def _pooled_sd(samples) -> float:
@@ -299,11 +301,7 @@ def search_gamma(ds, wl, scene_for, start, settings: FitSettings, n, front, back
         else:
             scene = scene_for(gamma)
             fit = fit_wavelength(scene, gamma, cur, settings, warm=warm_start)
-            if scene.shape is None:  # the paper's criterion
-                c, points = btdf_chi2(ds, thinnest, wl, fit, n, settings, front, back)
-            else:  # the profile of the joint objective (see the module docstring)
-                c, points = fit_chi2(scene, fit, settings.photons)
-            reps = _repeats(scene, fit, settings.photons, ds, thinnest, wl, n, settings, front, back)
+            c, reps, points = _profile_value(scene, fit, settings.photons, ds, thinnest, wl, n, settings, front, back)
             if on_point:
                 on_point(gamma, fit, c, reps, points)
         fits.append(fit)
