@@ -417,11 +417,12 @@ DEMO_WAVELENGTHS = "460:660:50"  # 560 nm and two either side, across the spectr
 DEMO_SAMPLED = "560"
 # what the demo's folder needs (measured: about 15 MiB for the default demo)
 DEMO_MIB = 100
-# seconds per fitted wavelength, for the Gamma search with the central
-# wavelength's fit, per sampled wavelength: the time-left estimate.  quick:
-# measured on the bundled PMMA (rough faces, 2 cores, README); standard: scaled
-# from it by the photon counts, not measured
-DEMO_COSTS = {"quick": (40.0, 360.0, 150.0), "standard": (100.0, 1500.0, 300.0)}
+# seconds per fitted wavelength, for the Gamma search (besides the central
+# wavelength's own fit), per sampled wavelength: the time-left estimate.
+# quick: measured on the bundled PMMA (rough faces, 2 cores, README, 2026-12-15:
+# 316 s for the search with the 560 nm fit, 25-45 s per other wavelength, 141 s
+# for the posterior); standard: scaled from it by the photon counts, not measured
+DEMO_COSTS = {"quick": (36.0, 280.0, 140.0), "standard": (100.0, 1500.0, 300.0)}
 
 
 class _Stages:
@@ -446,7 +447,7 @@ class _Stages:
 
 def _demo_costs(preset, n_fit, n_sampled, relief, search) -> dict:
     per_fit, per_search, per_sample = DEMO_COSTS.get(preset, DEMO_COSTS["standard"])
-    return dict(validate=2.0, relief=5.0 if relief else 0.0, fit=per_search * search + per_fit * n_fit, model=35.0,
+    return dict(validate=2.0, relief=5.0 if relief else 0.0, fit=per_search * search + per_fit * n_fit, model=25.0,
                 sample=per_sample * n_sampled, report=10.0 + 5.0 * n_sampled)
 
 
