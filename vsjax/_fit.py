@@ -15,11 +15,12 @@ Methods (`FitSettings.method`):
   atanh g), kept as the reference.
 
 Measured (`benchmarks/fit.py --quick`: three thin plates, 8e3 photons, data
-from 4e4 photons with another seed): Gauss-Newton 27 evaluations, errors below
-0.3 percent (MC sigma 2-5 percent); the profiled Nelder-Mead 266 evaluations,
-stalled 20 percent away along the mu-g valley (the direction the data pin
-least) in a pit of the jittery common-random-number surface; the paper's 3-D
-Nelder-Mead 429 evaluations, 70 percent away.
+from 4e4 photons with another seed, 2026-12-15): Gauss-Newton 44 evaluations,
+mu 3.3 percent off (MC sigma 8.8; on model seeds 1 and 2 +0.6 and +19.6
+percent, 49 and 56 evaluations); the profiled Nelder-Mead 268 evaluations, 7
+percent off and still moving along the mu-g valley (the direction the data pin
+least) when its restarts ran out; the paper's 3-D Nelder-Mead 391 evaluations,
+stalled 77 percent away in a pit of the jittery common-random-number surface.
 
 Stages: a first search with `photons_start` photons per configuration and a
 wide simplex, then one with `photons` from its optimum with a narrow simplex,
