@@ -149,9 +149,16 @@ def test_gamma_interval_from_a_parabola():
     # flat: the data do not pin Gamma, and the interval is the whole grid
     best, (lo, hi), determined, note = _interval_from_parabola(grid, [30.0 + 1e-3 * g for g in grid])
     assert not determined and (lo, hi) == (1.5, 3.5) and "mean cosine" in note
-    # the vertex below the grid (chi^2 still falling at 1.5): the whole grid, ordered
-    best, (lo, hi), determined, note = _interval_from_parabola(grid, [a * (g - 1.0) ** 2 for g in grid])
-    assert not determined and best == 1.5 and (lo, hi) == (1.5, 3.5)
+    # the vertex below the grid (chi^2 still falling at 1.5): not determined,
+    # and the interval is what chi^2 does not exclude: 10 at 1.5, 40 at 2.0
+    # (excluded, but Gamma between them is not), and beyond
+    chi2 = [a * (g - 1.0) ** 2 for g in grid]
+    best, (lo, hi), determined, note = _interval_from_parabola(grid, chi2)
+    assert not determined and best == 1.5 and (lo, hi) == (1.5, 2.0) and "excludes Gamma outside 1.5-2" in note
+    # with MC noise of 11 per value 2.0 is within 1 + 2 sqrt(2) 11 of the minimum, 2.5 is not
+    assert _interval_from_parabola(grid, chi2, noise=11.0)[1] == (1.5, 2.5)
+    # the same the other way round, in any grid order
+    assert _interval_from_parabola(grid[::-1], [a * (g - 4.0) ** 2 for g in grid[::-1]])[1:3] == ((3.0, 3.5), False)
 
 
 def test_gamma_interval_is_local_and_scaled_by_the_misfit():

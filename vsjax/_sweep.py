@@ -25,7 +25,8 @@ per wavelength), written to `out` after every wavelength and resumed from it.
    where some GHG function has the fitted mean cosine).  If the
    parabola does not open upwards, or the noise could flatten it, or the
    interval reaches the ends of the grid, the data do not pin Gamma: the
-   result says so (`gamma_determined = False`, the interval is the whole grid)
+   result says so (`gamma_determined = False`, the interval is the part of the
+   grid that chi^2 does not exclude beyond its noise)
    and only the mean cosine is meaningful.
    With `joint_shape` (by default in the search, and in the sweep's fits
    when that plate is optically thin, `JOINT_MAX_TAU`) that plate's BTDF shape
@@ -194,43 +195,59 @@ def _interval_from_parabola(grid, chi2, dof: int | None = None, noise: float = 0
     noise (`search_gamma` measures it).  The parabola is redrawn with that noise
     added (`NOISE_DRAWS` draws, a fixed stream): Gamma is determined only if
     `NOISE_CONFIDENCE` of them still curve upwards with the vertex inside the
-    grid, and the interval widens by the vertices' spread (in quadrature)."""
+    grid, and the interval widens by the vertices' spread (in quadrature).
+
+    Where Gamma is not determined the interval is the part of the grid the
+    data do not exclude (`_allowed`), the whole grid at worst."""
     order = np.argsort(np.asarray(grid, float))
     g, c = np.asarray(grid, float)[order], np.asarray(chi2, float)[order]
     lo_end, hi_end = float(g[0]), float(g[-1])
-    whole = (lo_end, hi_end)
     lowest = float(g[np.argmin(c)])
-    if g.size < 3:
-        return lowest, whole, False, "fewer than 3 Gamma values"
-    best, a = (float(v[0]) for v in _parabolas(g, c[None]))
-    if not a > 0:
-        return lowest, whole, False, (
-            "chi^2 does not curve upwards in Gamma: the data do not pin Gamma, only the mean cosine is determined"
-        )
     rise, note = 1.0, "chi^2 parabola, interval where it rises by 1"
     if dof and float(np.min(c)) > dof:
         rise = float(np.min(c)) / dof
         note = f"chi^2 parabola; chi2_min/dof = {rise:.2f} > 1, interval where it rises by that much"
+    allowed = _allowed(g, c, rise, noise)
+
+    def undetermined(gamma, why):
+        if allowed != (lo_end, hi_end):
+            why += f"; chi^2 excludes Gamma outside {allowed[0]:.3g}-{allowed[1]:.3g} (the interval)"
+        return gamma, allowed, False, why
+
+    if g.size < 3:
+        return undetermined(lowest, "fewer than 3 Gamma values")
+    best, a = (float(v[0]) for v in _parabolas(g, c[None]))
+    if not a > 0:
+        return undetermined(lowest, "chi^2 does not curve upwards in Gamma: the data do not pin Gamma, only the mean cosine is determined")
     half = math.sqrt(rise / a)
     if noise > 0:
         noisy = c + np.random.default_rng(0).normal(0.0, noise, (NOISE_DRAWS, c.size))
         v, a_n = _parabolas(g, noisy)
         held = (a_n > 0) & (v > lo_end) & (v < hi_end)
         if held.mean() < NOISE_CONFIDENCE:
-            return min(max(best, lo_end), hi_end), whole, False, (
+            return undetermined(min(max(best, lo_end), hi_end), (
                 f"the chi^2 profile's MC noise ({noise:.3g} per value) could flatten it or move its minimum out of "
                 f"the grid ({100 * (1 - held.mean()):.0f} percent of noisy redraws): the data do not pin Gamma at "
                 "this accuracy, only the mean cosine is determined"
-            )
+            ))
         spread = 0.5 * float(np.subtract(*np.percentile(v[held], [84, 16])))
         half = math.hypot(half, spread)
         note += f", widened by the vertex's spread under the profile's MC noise ({noise:.3g} per value)"
     lo, hi = best - half, best + half
     if lo <= lo_end or hi >= hi_end or not (lo_end <= best <= hi_end):
-        return min(max(best, lo_end), hi_end), whole, False, (
-            "the data do not pin Gamma within the searched range: only the mean cosine is determined"
-        )
+        return undetermined(min(max(best, lo_end), hi_end),
+                            "the data do not pin Gamma within the searched range: only the mean cosine is determined")
     return best, (lo, hi), True, note
+
+
+def _allowed(g, c, rise: float, noise: float) -> tuple[float, float]:
+    """The range of the sorted grid `g` that chi^2 `c` does not exclude: from
+    the grid value below the lowest one within `rise` plus 2 sigma of a
+    difference of two noisy values of the minimum, to the one above the
+    highest such (the bounds are excluded values, so Gamma between them and
+    their neighbours stays allowed), or the grid's ends."""
+    inside = np.flatnonzero(c <= np.min(c) + rise + 2 * math.sqrt(2) * noise)
+    return float(g[max(inside[0] - 1, 0)]), float(g[min(inside[-1] + 1, g.size - 1)])
 
 
 def _beyond_end(grid, chi2, noise: float, limits=GAMMA_LIMITS) -> float | None:
