@@ -282,3 +282,24 @@ def test_likelihood_errors_are_relative_to_the_true_value():
     n = len(means)
     assert abs(np.mean(means)) < 4 * np.std(means) / np.sqrt(n), np.mean(means)
     assert abs(np.mean(inside) - 0.9) < 3 * np.sqrt(0.9 * 0.1 / n), np.mean(inside)
+
+
+def test_intervals_tied_to_a_parameter_the_data_leave_open_are_marked_conditional():
+    """A chain where mu fills its prior and kappa moves with it (as along the
+    mu-g valley of thick plates): mu reads undetermined, and kappa, though
+    narrower than its prior, is marked conditional on the prior's range of mu;
+    g and Gamma, uncorrelated with mu, and the mean cosine made from them, are
+    not marked."""
+    from vsjax._posterior import summarize
+
+    rng = np.random.default_rng(0)
+    S, W = 2000, 8
+    prior = Prior(mu=(0.05, 0.45), kappa=(1e-4, 1e-2), g=(0.0, 0.97), gamma=(1.0, 4.0))
+    log_mu = rng.uniform(np.log(0.05), np.log(0.45), (S, W))
+    chain = np.stack([log_mu, rng.normal(0.7, 0.02, (S, W)), rng.normal(2.5, 0.1, (S, W)),
+                      log_mu + np.log(0.01) + rng.normal(0.0, 0.05, (S, W))], axis=-1)
+    post = summarize(chain, np.zeros((S, W)), 0.3, prior, SampleSettings(thin=1, target_ess=10))
+    v = {k: post.summary[k].get("verdict", "") for k in post.summary}
+    assert v["mu"].startswith("undetermined"), v
+    assert v["kappa"].startswith("constrained") and v["kappa"].endswith("conditional on the prior's range of mu, which the data leave open"), v
+    assert "conditional" not in v["g"] + v["gamma"] + v["mean_cosine"], v

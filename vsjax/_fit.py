@@ -273,7 +273,7 @@ def _points(scene, gamma, thetas, keys, counts, shape, kappas, profile):
     return jax.lax.map(one, (thetas, keys, counts, shape, kappas, profile))
 
 
-def walk_points(scene: Scene, gamma, thetas, photons, keys=None, kappa=None, shape: bool = True):
+def walks_at(scene: Scene, gamma, thetas, photons, keys=None, kappa=None, shape: bool = True):
     """`_points` at any number of points, in calls of `POINTS_PER_CALL` (the
     last padded with walks of no photons, which cost nothing).  `photons` and
     `kappa` per point or one for all; `keys` per point (default the scene's);
@@ -307,7 +307,7 @@ def evaluate(scene: Scene, mu, kappa, g, gamma, photons):
     """(kappa, R_T, T_T, R_stderr, T_stderr, Phi, residuals) at given parameters;
     `kappa=None` profiles it from the same walks."""
     theta = _to_theta(mu, 0.5, g, "profile")
-    tally, kappas, _, _ = walk_points(scene, gamma, theta, photons, kappa=kappa, shape=False)
+    tally, kappas, _, _ = walks_at(scene, gamma, theta, photons, kappa=kappa, shape=False)
     tally = jax.tree_util.tree_map(lambda x: x[0], tally)
     out = _values(scene, tally, kappas[0])
     return (float(kappas[0]), *(np.asarray(x, float) for x in out[:4]), float(out[4]), np.asarray(out[5], float))
@@ -319,13 +319,13 @@ def fit_chi2(scene: Scene, fit: "PointFit", photons: int, streams=(None,)) -> tu
     and the number of residuals."""
     keys = [scene.key if s is None else jax.random.fold_in(scene.key, s) for s in streams]
     theta = _to_theta(fit.mu, fit.kappa, fit.g, "profile")
-    *_, chi2 = walk_points(scene, fit.gamma, [theta] * len(keys), photons, keys=keys, kappa=fit.kappa)
+    *_, chi2 = walks_at(scene, fit.gamma, [theta] * len(keys), photons, keys=keys, kappa=fit.kappa)
     return [float(c) for c in chi2], 2 * len(scene.labels) + (0 if scene.shape is None else int(scene.shape.f_E.size))
 
 
 def _profiled_points(scene, gamma, photons, thetas):
     """Residual vectors and Phi at several (log mu, atanh g), kappa profiled."""
-    _, _, r, _ = walk_points(scene, gamma, thetas, photons)
+    _, _, r, _ = walks_at(scene, gamma, thetas, photons)
     r = np.asarray(r, float)
     return r, np.sum(r * r, axis=1)
 
@@ -373,7 +373,7 @@ def _linearized(scene, gamma, photons, theta, kappa=None):
     keys = [scene.key] * 5 + [jax.random.fold_in(scene.key, 1)] * 4
     counts = [photons] + [max(photons // 2, 1)] * 8
     # the sides' own kappas are not used: their values are taken at the centre's
-    tallies, kappas, _, _ = walk_points(scene, gamma, thetas, counts, keys=keys, kappa=kappa, shape=False)
+    tallies, kappas, _, _ = walks_at(scene, gamma, thetas, counts, keys=keys, kappa=kappa, shape=False)
     centre, Ja, Jb = _jacobians(scene, tallies, kappas[0])
     return float(kappas[0]), tuple(np.asarray(x, float) for x in centre), (np.asarray(Ja, float), np.asarray(Jb, float))
 

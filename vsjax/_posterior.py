@@ -708,6 +708,31 @@ def _verdict(x, lo, hi) -> str:
     return "constrained: the 90 percent interval is narrower than the prior"
 
 
+# a parameter correlated beyond this with one the data leave to the prior has
+# an interval that holds only within the prior's range of that one
+CONDITIONAL_CORRELATION = 0.3
+
+
+def _mark_conditional(summary: dict, names, corr):
+    """Append to the verdicts of parameters (and of the mean cosine) correlated
+    with a free one that is not constrained (undetermined, or against a prior
+    bound) that their intervals are conditional on the prior's range of it.
+
+    Why: the prior box is centred on the point fit; where the data do not pin
+    mu and the fit stopped far along the mu-g valley, the box cut off the
+    truth, and the mean cosine and kappa, which move with mu along that valley,
+    excluded it at 90 percent (bundled PMMA, standard demo, 2026-12-15)."""
+    names = list(names)
+    loose = [k for k in names if not summary[k].get("verdict", "constrained").startswith(("constrained", "fixed"))]
+    for k in names:
+        if k in loose:
+            continue
+        tied = [q for q in loose if abs(corr[names.index(k)][names.index(q)]) > CONDITIONAL_CORRELATION]
+        if tied:
+            cond = f"conditional on the prior's range of {' and '.join(tied)}, which the data leave open"
+            summary[k]["verdict"] = f"{summary[k]['verdict']}; {cond}" if summary[k].get("verdict") else cond
+
+
 def _load_chain(path: str | None, W: int, D: int):
     """An emcee memory backend holding the checkpoint at `path` (empty if none)."""
     import emcee
@@ -811,6 +836,7 @@ def summarize(chain, log_prob, acceptance, prior: Prior, settings: SampleSetting
         summary[k] = entry
     M = np.array([draws[k].ravel() for k in free_names])
     corr = np.corrcoef(M) if len(free_names) > 1 else np.ones((1, 1))
+    _mark_conditional(summary, free_names, corr)
     sampled = [k for k in NAMES if summary[k]["r_hat"] is not None]
     worst_rhat = max(summary[k]["r_hat"] for k in sampled)
     worst_ess = min(summary[k]["ess"] for k in sampled)
