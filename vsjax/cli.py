@@ -419,10 +419,10 @@ DEMO_SAMPLED = "560"
 DEMO_MIB = 100
 # seconds per fitted wavelength, for the Gamma search (besides the central
 # wavelength's own fit), per sampled wavelength: the time-left estimate.
-# quick: measured on the bundled PMMA (rough faces, 2 cores, README, 2026-12-15:
-# 316 s for the search with the 560 nm fit, 25-45 s per other wavelength, 141 s
-# for the posterior); standard: scaled from it by the photon counts, not measured
-DEMO_COSTS = {"quick": (36.0, 280.0, 140.0), "standard": (100.0, 1500.0, 300.0)}
+# Measured on the bundled PMMA (rough faces, 2 cores, README, 2026-12-15):
+# quick 316 s for the search with the 560 nm fit, 25-45 s per other wavelength,
+# 141 s for the posterior; standard 914 s, 208-352 s, 369 s
+DEMO_COSTS = {"quick": (36.0, 280.0, 140.0), "standard": (290.0, 620.0, 370.0)}
 
 
 class _Stages:
