@@ -96,7 +96,7 @@ def run(args, seed):
         last[0] = now
 
     t1 = time.perf_counter()
-    post, emu, report = sample_wavelength(scene, prior, start, settings, on_stage=on_stage)
+    post, emu, report = sample_wavelength(scene, prior, start, settings, on_stage=on_stage, movable=("mu", "kappa", "g"))
     t_sample = time.perf_counter() - t1
     like = Likelihood.of(scene, emu, settings.scale_max)
     rate = throughput(emu, like, prior, settings.walkers)

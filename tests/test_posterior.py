@@ -303,3 +303,46 @@ def test_intervals_tied_to_a_parameter_the_data_leave_open_are_marked_conditiona
     assert v["mu"].startswith("undetermined"), v
     assert v["kappa"].startswith("constrained") and v["kappa"].endswith("conditional on the prior's range of mu, which the data leave open"), v
     assert "conditional" not in v["g"] + v["gamma"] + v["mean_cosine"], v
+
+
+def test_prior_bounds_the_chain_piles_against_move_out():
+    """`pushed_bounds` names the movable bounds that more than 2 percent of the
+    draws press against (not g's high one, nor kappa's at 0.5; kappa's with
+    mu's), and `Prior.moved` moves them by the default box's factors."""
+    from vsjax._posterior import pushed_bounds
+
+    rng = np.random.default_rng(2)
+    prior = Prior(mu=(0.05, 0.45), kappa=(1e-3, 0.5), g=(0.0, 0.97), gamma=(1.0, 4.0))
+    lo, hi = prior.bounds()
+    x = np.column_stack([rng.uniform(lo[0], hi[0], 4000), rng.normal(0.5, 0.05, 4000), rng.normal(2.5, 0.1, 4000),
+                         rng.normal(np.log(0.02), 0.1, 4000)])
+    # kappa follows mu, but not beyond 0.5
+    assert pushed_bounds(prior, x) == [("mu", "low"), ("mu", "high"), ("kappa", "low")]
+    assert pushed_bounds(prior, x, movable=("mu",)) == [("mu", "low"), ("mu", "high")]
+    assert pushed_bounds(prior, x, movable=("kappa", "g")) == []
+    x[:, 1], x[:, 3] = rng.uniform(0.0, 0.97, 4000), np.log(0.5) - 0.001 * rng.uniform(size=4000)
+    assert pushed_bounds(prior, x, movable=("g", "kappa")) == [("g", "low")]
+    moved = prior.moved([("mu", "low"), ("mu", "high"), ("g", "low"), ("kappa", "low"), ("kappa", "high")])
+    np.testing.assert_allclose([*moved.mu, *moved.kappa, *moved.g], [0.05 / 3, 1.35, 1e-4, 0.5, -0.3, 0.97])
+    assert moved.gamma == prior.gamma
+
+
+def test_a_prior_that_cuts_the_posterior_is_moved_until_it_holds_the_truth(data, tmp_path):
+    """A default box centred on a start far from the truth (mu 0.065 against
+    0.1, its high bound 0.075): the chain piles against that bound, the bound
+    moves out and the posterior's 90 percent interval holds the truth; in
+    the first box, the chain piled against it."""
+    from vsjax._sampling import sample_wavelength
+
+    scene = build_scene(data, 560.0, photons=TINY.photons, steps=TINY.steps, seed=0, precision="float32")
+    prior = Prior(mu=(0.03, 0.075), kappa=(1e-3, 0.05), g=(0.5, 0.85), gamma=(1.2, 3.0))
+    start = dict(mu=0.065, kappa=0.0065, g=0.7, gamma=2.0)
+    post, _, report = sample_wavelength(scene, prior, start, TINY, folder=str(tmp_path), check_modes=False, movable=("mu", "kappa", "g"))
+    assert report["prior_moves"][0] == [["mu", "high"], ["kappa", "high"]], report  # kappa follows mu
+    assert report["prior"]["mu"][1] >= 3 * 0.075 - 1e-12
+    s = post.summary["mu"]
+    assert s["q05"] < TRUTH["mu"] < s["q95"], s
+    # the first box's chain (stopped after its first chunk) piled against the bound
+    with np.load(tmp_path / "chain_posterior.npz") as f:
+        mu = np.exp(f["chain"][len(f["chain"]) // 4:, :, 0])
+    assert np.mean(mu > 0.075 * 0.97) > 0.05 and mu.max() <= 0.075  # a flat posterior would put 3 percent there

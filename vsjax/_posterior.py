@@ -3,8 +3,9 @@
 Protocol
 --------
 - `Prior`: independent bounded priors, log-uniform in mu and kappa, uniform
-  in g and Gamma (`Prior.around(fit)` is the default box; a bound pair with
-  low == high fixes that parameter).  Coordinates x = (log mu, g, Gamma,
+  in g and Gamma (`Prior.around(fit)` is the default box, whose bounds move
+  out where the chain piles against them: `pushed_bounds`, `Prior.moved`; a
+  bound pair with low == high fixes that parameter).  Coordinates x = (log mu, g, Gamma,
   log kappa), in which the prior is flat.
 - `Emulator` / `build_emulator(scene, box, settings, prior)`: the model's R_T,
   T_T of every configuration of the scene as a least-squares Chebyshev series
@@ -121,12 +122,30 @@ class Prior:
         """The default box around a point fit: mu within a factor 3, kappa within
         a factor 10 (at most 0.5), g from min(0, g - 0.2) to 0.97, Gamma in
         [1, 4] (the paper's range) or fixed at `gamma`.  Wide against what the
-        data pin (the report flags a posterior piled against a bound)."""
+        data pin on a thin plate; on thick plates mu and g are free along a
+        valley, and `_sampling.sample_wavelength` moves the bounds the chain
+        piles against (`pushed_bounds`, `moved`)."""
         return cls(
             mu=(mu / 3, mu * 3), kappa=(kappa / 10, min(kappa * 10, 0.5)),
             g=(min(0.0, g - 0.2), max(0.97, min(g + 0.05, G_MAX))),
             gamma=(1.0, 4.0) if gamma is None else (gamma, gamma),
         )
+
+    def moved(self, pushed) -> "Prior":
+        """The box with each bound of `pushed` ((name, 'low'/'high') pairs)
+        moved out by `BOUND_STEPS`: mu's by a factor 3, kappa's by a factor 10
+        (at most `KAPPA_MAX`), g's low one by 0.3 (at least -G_MAX)."""
+        b = {p: list(getattr(self, p)) for p in ("mu", "kappa", "g", "gamma")}
+        for name, side in pushed:
+            lo, hi = b[name]
+            step = BOUND_STEPS[name]
+            if name == "g":
+                b[name][0] = max(lo - step, -G_MAX)
+            elif side == "low":
+                b[name][0] = lo / step
+            else:
+                b[name][1] = min(hi * step, KAPPA_MAX) if name == "kappa" else hi * step
+        return Prior(**{k: tuple(v) for k, v in b.items()})
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """(lo, hi) in the coordinates x."""
@@ -141,6 +160,46 @@ class Prior:
 
     def to_dict(self) -> dict:
         return {p: list(getattr(self, p)) for p in ("mu", "kappa", "g", "gamma")}
+
+
+# how far `Prior.moved` takes a bound the chain piles against: mu and kappa by
+# the factors of `Prior.around`, g's low bound (its high one, 0.97, is where
+# the emulator's walks stop: `G_WALK_MAX`) by 0.3
+BOUND_STEPS = dict(mu=3.0, kappa=10.0, g=0.3)
+KAPPA_MAX = 0.5
+
+
+def pushed_bounds(prior: Prior, draws_x: np.ndarray, movable=("mu", "kappa", "g"), margin: float = 0.03,
+                  share: float = 0.02) -> list[tuple[str, str]]:
+    """Bounds of the prior that cut into the posterior and may move: (name,
+    'low'/'high') of the `movable` free parameters where more than `share` of
+    the draws (x) lie within `margin` of the prior's width from that bound,
+    as `box_edges_touched` tests the emulator's box; not g's high bound, nor
+    kappa's at `KAPPA_MAX`, nor g's at -G_MAX.  Where mu's bound moves, so
+    does kappa's on that side: along the valley kappa follows mu at a fixed
+    absorption coefficient (and a wider kappa box costs no walks).
+
+    Why: with thick plates only the transport mean free path and the
+    absorption are pinned, and mu and g (with kappa, which follows mu at a
+    fixed absorption coefficient) drift along a valley to the box's bounds;
+    a box centred on a point fit that stopped far along it left out the
+    truth, and the mean cosine and kappa excluded it at 90 percent (bundled
+    PMMA, standard demo, 2026-12-15)."""
+    lo, hi = prior.bounds()
+    out = []
+    for name in movable:
+        i = PARAMS.index(name)
+        w = hi[i] - lo[i]
+        if w <= 0:
+            continue
+        x = draws_x[:, i]
+        if np.mean(x < lo[i] + margin * w) > share and not (name == "g" and prior.g[0] <= -G_MAX):
+            out.append((name, "low"))
+        if np.mean(x > hi[i] - margin * w) > share and name != "g":
+            out.append((name, "high"))
+    if "kappa" in movable and lo[3] < hi[3]:
+        out += [("kappa", side) for n, side in list(out) if n == "mu" and ("kappa", side) not in out]
+    return [(n, side) for n, side in out if (n, side) != ("kappa", "high") or prior.kappa[1] < KAPPA_MAX]
 
 
 def to_x(mu, kappa, g, gamma) -> np.ndarray:
@@ -377,12 +436,12 @@ def _walk_values(scene: Scene, pts, kappas, photons):
 # change between runs, so that an unconverged chain can be continued
 EMULATOR_FIELDS = ("photons", "steps", "points", "degree", "kappa_nodes", "kappa_degree", "precision", "seed")
 CHAIN_FIELDS = EMULATOR_FIELDS + ("validation", "walkers", "scale_max")
-KAPPA_MAX = 0.5
 WALK_BATCH = 16  # walk points per compiled call
 
 
-def _digest(scene: Scene, box, settings: SampleSettings) -> str:
+def _digest(scene: Scene, box, settings: SampleSettings, prior: Prior) -> str:
     fields = {k: getattr(settings, k) for k in EMULATOR_FIELDS}
+    fields["prior"] = prior.to_dict()  # where the walk points are
     h = hashlib.sha256(json.dumps([fields, [list(x) for x in scene.labels]]).encode())
     shape = () if scene.shape is None else (scene.shape.thickness, scene.shape.f_E, scene.shape.ring_weights)
     for a in (*box, scene.thickness, scene.R_E, scene.T_E, scene.n, jax.random.key_data(scene.key), *shape):
@@ -455,7 +514,7 @@ def build_emulator(scene: Scene, box, settings: SampleSettings, prior: Prior, ca
     rings = 0 if scene.shape is None else int(scene.shape.f_E.shape[0])
     V = 2 * len(scene.labels) + rings
     P, K = len(u), settings.kappa_nodes
-    digest = _digest(scene, (lo, hi), settings)
+    digest = _digest(scene, (lo, hi), settings, prior)
     values, rel = np.full((P, K, V), np.nan), np.full((P, K, V), np.nan)
     if cache and os.path.exists(cache):
         with np.load(cache) as old:
@@ -760,7 +819,7 @@ def _save_chain(store, path: str):
 
 
 def sample(emulator: Emulator, like: Likelihood, prior: Prior, start: dict, settings: SampleSettings,
-           checkpoint: str | None = None, progress=None) -> Posterior:
+           checkpoint: str | None = None, progress=None, stop=None) -> Posterior:
     """emcee with `settings.walkers` walkers from a ball around `start`
     {mu, kappa, g, gamma}, in chunks of `settings.chunk` steps until the chain
     converges (`summarize`: after a burn-in of a quarter of the chain, every
@@ -769,7 +828,9 @@ def sample(emulator: Emulator, like: Likelihood, prior: Prior, start: dict, sett
     `RHAT_MAX`) or
     `settings.max_steps` is reached.  `checkpoint`: an .npz file that keeps
     the chain after every chunk (module docstring); a chain found there is
-    continued.  `progress(steps, max_steps, min_ess)` after each chunk."""
+    continued.  `progress(steps, max_steps, min_ess)` after each chunk;
+    `stop(posterior)`, if given, also ends the chain after a chunk where it
+    is true (a box to be widened: why run on in it)."""
     import emcee
 
     lo, hi = prior.bounds()
@@ -791,7 +852,7 @@ def sample(emulator: Emulator, like: Likelihood, prior: Prior, start: dict, sett
             post = summarize(store.get_chain(), store.get_log_prob(), float(np.mean(store.accepted / store.iteration)), prior, settings)
             if progress:
                 progress(it, settings.max_steps, min(v["ess"] for v in post.summary.values() if v["ess"] is not None))
-            if post.converged or it >= settings.max_steps:
+            if post.converged or it >= settings.max_steps or (stop and stop(post)):
                 return post
         sampler.run_mcmc(state, min(settings.chunk, settings.max_steps - it) // thin, thin_by=thin, progress=False)
         state = None

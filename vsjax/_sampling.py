@@ -36,7 +36,7 @@ from ._files import replace_atomically, write_text
 from ._objective import PAPER_ANGLES, build_scene
 from ._posterior import (
     CHAIN_FIELDS, NAMES, Likelihood, Prior, SampleSettings, box_edges_touched, build_emulator, compare_with_walks,
-    emulator_box, multimodality, ring_scale, sample, validate_emulator,
+    emulator_box, multimodality, pushed_bounds, ring_scale, sample, validate_emulator,
 )
 from ._version import __version__
 
@@ -80,6 +80,7 @@ def wavelength_entry(post, emu_report: dict, wl: float, wall_s: float) -> dict:
     entry.update(status=post.status, converged=post.converged, steps=post.steps, discard=post.discard,
                  acceptance=post.acceptance, correlation=post.correlation, multimodality=post.multimodality,
                  emulator={k: emu_report[k] for k in ("rms", "max", "points", "at_posterior", "box_touched", "widths")},
+                 prior={k: emu_report[k] for k in ("prior", "prior_moves", "prior_pushed")},
                  wall_s=wall_s)
     return entry
 
@@ -161,8 +162,9 @@ def sample_dataset(ds, starts: dict, settings: SampleSettings, *, out: str, gamm
         tag = _tag(wl)
         stage = (lambda st, i, k: on_stage(wl, st, i, k)) if on_stage and parallel == 1 else None
         say = (lambda m: progress(f"{wl:g} nm: {m}")) if progress else None
+        movable = [k for k in ("mu", "kappa", "g") if k not in (prior or {})]
         post, emu, emu_report = sample_wavelength(scene, pr, s, settings, folder=out, tag=tag, check_modes=check_modes,
-                                                  progress=say, on_stage=stage)
+                                                  progress=say, on_stage=stage, movable=movable)
         _predictive(post, emu, scene, settings)
         wall = time.perf_counter() - t0
         entry = wavelength_entry(post, emu_report, wl, wall)
@@ -190,15 +192,20 @@ def sample_dataset(ds, starts: dict, settings: SampleSettings, *, out: str, gamm
 
 
 def sample_wavelength(scene, prior: Prior, start: dict, settings: SampleSettings, *, folder: str | None = None,
-                      tag: str = "posterior", check_modes: bool = True, progress=None, on_stage=None):
+                      tag: str = "posterior", check_modes: bool = True, progress=None, on_stage=None, movable=()):
     """One wavelength: the emulator around `start` (`emulator_box`), checked
     against walks, the chain, and, where the posterior reaches an edge of the
-    emulator's box in l_tr or mu_a, the box widened (that factor squared, at
-    most `MAX_WIDENINGS` times) and everything redone; then the emulator at
-    posterior draws against walks, and the multimodality check.  `folder`
-    keeps the emulator's walks and the chain (`chain_<tag>.npz`) so an
-    interrupted run resumes.  **Returns:** (Posterior, Emulator, report)."""
+    emulator's box in l_tr or mu_a, the box widened (that factor squared), or
+    piles against a bound of the prior that is `movable` (names: the default
+    box's, not the user's), that bound moved out (`Prior.moved`), and
+    everything redone, at most `MAX_WIDENINGS` times (a chain that reaches an
+    edge stops at the end of its chunk: its box is to change anyway); then
+    the emulator at posterior draws against walks, and the multimodality
+    check.  `folder` keeps the emulator's walks and the chain
+    (`chain_<tag>.npz`) so an interrupted run resumes.
+    **Returns:** (Posterior, Emulator, report)."""
     widths = list(BOX_WIDTHS)
+    moves = []
     for attempt in range(MAX_WIDENINGS + 1):
         name = tag if attempt == 0 else f"{tag}_box{attempt}"
         emu = build_emulator(scene, emulator_box(prior, start, widths), settings, prior,
@@ -208,17 +215,25 @@ def sample_wavelength(scene, prior: Prior, start: dict, settings: SampleSettings
         if progress:
             progress(f"emulator vs walks at {report['points']} points: RMS {report['rms']:.3f}, max {report['max']:.3f} relative")
         like = Likelihood.of(scene, emu, settings.scale_max)
+        last = attempt == MAX_WIDENINGS
+        edges = lambda p: (box_edges_touched(emu, _flat_x(p)), pushed_bounds(prior, _flat_x(p), movable))
         post = sample(emu, like, prior, start, settings, checkpoint=os.path.join(folder, f"chain_{name}.npz") if folder else None,
-                      progress=(lambda i, k, e: on_stage("sample", i, k)) if on_stage else None)
-        touched = box_edges_touched(emu, _flat_x(post))
-        grow = {i for i, _ in touched}
-        if not grow or attempt == MAX_WIDENINGS:
+                      progress=(lambda i, k, e: on_stage("sample", i, k)) if on_stage else None,
+                      stop=None if last else (lambda p: any(edges(p))))
+        touched, pushed = edges(post)
+        if not (touched or pushed) or last:
             break
-        for i in grow:
+        for i in {i for i, _ in touched}:
             widths[0 if i == 0 else 1] **= 2
-        if progress:
+        if touched and progress:
             progress(f"the posterior reaches the emulator's box ({touched}); widening it to factors {widths}")
-    report.update(box_touched=[list(t) for t in touched], widths=widths)
+        if pushed:
+            prior = prior.moved(pushed)
+            moves.append([list(p) for p in pushed])
+            if progress:
+                progress(f"the posterior piles against the prior's bounds {pushed}; moving them out: {prior.to_dict()}")
+    report.update(box_touched=[list(t) for t in touched], widths=widths, prior=prior.to_dict(), prior_moves=moves,
+                  prior_pushed=[list(p) for p in pushed])
     if touched:
         post.status += "; the emulator's box cuts the posterior at " + ", ".join(f"{BOX_NAMES[i]} {side}" for i, side in touched)
         post.converged = False

@@ -900,7 +900,7 @@ def build_parser() -> argparse.ArgumentParser:
     smp.add_argument("--back", default="smooth", help="back face (raw data)")
     smp.add_argument("--joint-shape", choices=("auto", "on", "off"), default="auto",
                      help="the thinnest plate's normal-incidence BTDF shape in the likelihood (auto: if its h/mu <= 6)")
-    smp.add_argument("--prior", help="override prior bounds: mu=LOW:HIGH,kappa=...,g=...,gamma=... (default: around the fit)")
+    smp.add_argument("--prior", help="override prior bounds: mu=LOW:HIGH,kappa=...,g=...,gamma=... (default: around the fit; mu, kappa and g's low bound move out where the chain piles against them)")
     smp.add_argument("--preset", choices=("auto", "quick", "standard"), default="standard",
                      help="emulator walks and sampler budget (see README); auto: the emulator's photons and steps from pilot walks on the data")
     smp.add_argument("--ess", type=int, help="target effective sample size per parameter")
