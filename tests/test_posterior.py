@@ -346,3 +346,22 @@ def test_a_prior_that_cuts_the_posterior_is_moved_until_it_holds_the_truth(data,
     with np.load(tmp_path / "chain_posterior.npz") as f:
         mu = np.exp(f["chain"][len(f["chain"]) // 4:, :, 0])
     assert np.mean(mu > 0.075 * 0.97) > 0.05 and mu.max() <= 0.075  # a flat posterior would put 3 percent there
+
+
+def test_a_later_box_takes_the_earlier_walks_at_the_points_it_shares(emulated, tmp_path):
+    """Walks are taken from an earlier build's file where the point, box and
+    settings agree: the emulator is the one walked afresh, bitwise, and only
+    the new points are walked."""
+    scene, prior, _, _ = emulated
+    tiny = dataclasses.replace(TINY, photons=200, points=20, degree=2)
+    wider = prior.moved([("mu", "high")])
+    box = emulator_box(prior, TRUTH)
+    first = str(tmp_path / "first.npz")
+    build_emulator(scene, box, tiny, prior, cache=first)
+    fresh = build_emulator(scene, box, tiny, wider)
+    done = []
+    reused = build_emulator(scene, box, tiny, wider, cache=str(tmp_path / "second.npz"), reuse=[first],
+                            progress=lambda i, k: done.append(i))
+    np.testing.assert_array_equal(np.asarray(reused.coef), np.asarray(fresh.coef))
+    shared = {r.tobytes() for r in walk_points(box, prior, 20)} & {r.tobytes() for r in walk_points(box, wider, 20)}
+    assert 0 < len(shared) < 20 and done[0] == len(shared) + min(16, 20 - len(shared)), (len(shared), done)

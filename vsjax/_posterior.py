@@ -439,9 +439,10 @@ CHAIN_FIELDS = EMULATOR_FIELDS + ("validation", "walkers", "scale_max")
 WALK_BATCH = 16  # walk points per compiled call
 
 
-def _digest(scene: Scene, box, settings: SampleSettings, prior: Prior) -> str:
+def _digest(scene: Scene, box, settings: SampleSettings) -> str:
+    """What a walk at a point of the box depends on (the points themselves
+    are kept beside the walks: `build_emulator`)."""
     fields = {k: getattr(settings, k) for k in EMULATOR_FIELDS}
-    fields["prior"] = prior.to_dict()  # where the walk points are
     h = hashlib.sha256(json.dumps([fields, [list(x) for x in scene.labels]]).encode())
     shape = () if scene.shape is None else (scene.shape.thickness, scene.shape.f_E, scene.shape.ring_weights)
     for a in (*box, scene.thickness, scene.R_E, scene.T_E, scene.n, jax.random.key_data(scene.key), *shape):
@@ -498,13 +499,17 @@ def walk_points(box, prior: Prior, count: int) -> np.ndarray:
     return np.array(out[:count])
 
 
-def build_emulator(scene: Scene, box, settings: SampleSettings, prior: Prior, cache: str | None = None, progress=None) -> Emulator:
+def build_emulator(scene: Scene, box, settings: SampleSettings, prior: Prior, cache: str | None = None, progress=None,
+                   reuse=()) -> Emulator:
     """Walk `settings.points` points of `box` (lo, hi) in u that lie in the
     prior (`walk_points`), each at `kappa_nodes` values of mu_a (Lobatto nodes
     of the box's mu_a range, from the same walks), and fit the series.
-    `cache`: an .npz file of the walks done so far (written after every batch,
-    atomically), so an interrupted build resumes; used only if made with the
-    same scene, box and settings.  `progress(done, total)` after every batch."""
+    `cache`: an .npz file of the walks done so far and their points (written
+    after every batch, atomically), so an interrupted build resumes; `reuse`:
+    cache files of earlier builds (with other priors).  A walk found in either
+    at the same point, made with the same scene, box and settings, is taken
+    instead of walked again: with the same key and photons it is the same
+    walk.  `progress(done, total)` after every batch."""
     lo, hi = (np.asarray(b, float) for b in box)
     walk_dims = tuple(i for i in range(3) if hi[i] > lo[i])
     index = basis_indices(len(walk_dims), settings.degree)
@@ -514,24 +519,28 @@ def build_emulator(scene: Scene, box, settings: SampleSettings, prior: Prior, ca
     rings = 0 if scene.shape is None else int(scene.shape.f_E.shape[0])
     V = 2 * len(scene.labels) + rings
     P, K = len(u), settings.kappa_nodes
-    digest = _digest(scene, (lo, hi), settings, prior)
+    digest = _digest(scene, (lo, hi), settings)
     values, rel = np.full((P, K, V), np.nan), np.full((P, K, V), np.nan)
-    if cache and os.path.exists(cache):
-        with np.load(cache) as old:
-            if str(old["digest"]) == digest:
-                values, rel = old["values"].copy(), old["rel"].copy()
+    row = {r.tobytes(): i for i, r in enumerate(u)}
+    for path in (cache, *reuse):
+        if path and os.path.exists(path):
+            with np.load(path) as old:
+                if "u" in old and str(old["digest"]) == digest:
+                    for j, r in enumerate(old["u"]):
+                        i = row.get(r.tobytes())
+                        if i is not None and not np.isfinite(values[i]).all():
+                            values[i], rel[i] = old["values"][j], old["rel"][j]
     pts = np.asarray(from_u(jnp.asarray(u)), float)[:, :3]  # (log mu, g, Gamma)
     kappas = np.minimum(np.exp(pts[:, :1] + log_mu_a[None, :]), KAPPA_MAX)
-    for start in range(0, P, WALK_BATCH):
-        sl = slice(start, min(start + WALK_BATCH, P))
-        if np.isfinite(values[sl]).all():
-            continue
-        values[sl], err = _walk_batch(scene, pts[sl], kappas[sl], settings.photons)
-        rel[sl] = err / values[sl]
+    missing = np.flatnonzero(~np.isfinite(values).all(axis=(1, 2)))
+    for start in range(0, len(missing), WALK_BATCH):
+        idx = missing[start:start + WALK_BATCH]
+        values[idx], err = _walk_batch(scene, pts[idx], kappas[idx], settings.photons)
+        rel[idx] = err / values[idx]
         if cache:
-            replace_atomically(cache, lambda tmp: np.savez(tmp, digest=digest, values=values, rel=rel), ".tmp.npz")
+            replace_atomically(cache, lambda tmp: np.savez(tmp, digest=digest, u=u, values=values, rel=rel), ".tmp.npz")
         if progress:
-            progress(sl.stop, P)
+            progress(P - len(missing) + start + len(idx), P)
     if not (np.isfinite(values).all() and (values > 0).all()):
         raise ValueError("the emulator's walks gave a zero or non-finite R, T or BTDF ring inside its box; narrow the prior")
     span = np.where(hi > lo, hi - lo, 1.0)

@@ -202,20 +202,22 @@ def sample_wavelength(scene, prior: Prior, start: dict, settings: SampleSettings
     edge stops at the end of its chunk: its box is to change anyway); then
     the emulator at posterior draws against walks, and the multimodality
     check.  `folder` keeps the emulator's walks and the chain
-    (`chain_<tag>.npz`) so an interrupted run resumes.
+    (`chain_<tag>.npz`) so an interrupted run resumes, and a later box takes
+    the earlier boxes' walks at the points it shares.
     **Returns:** (Posterior, Emulator, report)."""
     widths = list(BOX_WIDTHS)
     moves = []
-    for attempt in range(MAX_WIDENINGS + 1):
-        name = tag if attempt == 0 else f"{tag}_box{attempt}"
-        emu = build_emulator(scene, emulator_box(prior, start, widths), settings, prior,
-                             cache=os.path.join(folder, f"emulator_{name}.npz") if folder else None,
+    names = [tag] + [f"{tag}_box{a}" for a in range(1, MAX_WIDENINGS + 1)]
+    walks = [os.path.join(folder, f"emulator_{n}.npz") if folder else None for n in names]
+    for attempt, name in enumerate(names):
+        # the walks of the earlier boxes at points this one shares are taken, not redone
+        emu = build_emulator(scene, emulator_box(prior, start, widths), settings, prior, cache=walks[attempt], reuse=walks[:attempt],
                              progress=(lambda i, k: on_stage("emulator", i, k)) if on_stage else None)
         emu, report = validate_emulator(emu, scene, prior, settings)
         if progress:
             progress(f"emulator vs walks at {report['points']} points: RMS {report['rms']:.3f}, max {report['max']:.3f} relative")
         like = Likelihood.of(scene, emu, settings.scale_max)
-        last = attempt == MAX_WIDENINGS
+        last = attempt == len(names) - 1
         edges = lambda p: (box_edges_touched(emu, _flat_x(p)), pushed_bounds(prior, _flat_x(p), movable))
         post = sample(emu, like, prior, start, settings, checkpoint=os.path.join(folder, f"chain_{name}.npz") if folder else None,
                       progress=(lambda i, k, e: on_stage("sample", i, k)) if on_stage else None,
