@@ -133,3 +133,22 @@ def test_rough_faces_from_the_command_line(capsys):
     result = _json(capsys, ["forward", *PLATE, *SMALL, "--front", "ggx:0.2", "--back", "beckmann:0.1", "--json"])
     assert result["R_specular"] == 0 and result["settings"]["front"] == "ggx:0.2"
     assert abs(sum(result[k] for k in ("R", "T", "A", "residual")) - 1) < 1e-6
+
+
+def test_demo_time_left_ignores_stages_found_done(monkeypatch, capsys):
+    """The demo's estimate of the time left scales by the pace of the stages
+    that did their work; a stage found done (a resumed demo) does not make
+    the machine look fast."""
+    from vsjax import cli
+
+    clock = [0.0]
+    monkeypatch.setattr(cli.time, "perf_counter", lambda: clock[0])
+    st = cli._Stages(dict(fit=100.0, model=80.0, sample=100.0))
+    for name, took in (("fit", 1.0), ("model", 160.0)):  # the fit resumed; the model at half the pace
+        st.start(name, name)
+        clock[0] += took
+        st.finish()
+    st.start("sample", "sample")
+    left = [float(line.split("about ")[1].split(" min")[0]) for line in capsys.readouterr().err.splitlines()]
+    # 280 s at the start; 180 s after the resumed fit (no pace yet); then twice 100 s
+    assert left == [round(280 / 60, 1), round(180 / 60, 1), round(200 / 60, 1)], left

@@ -421,28 +421,34 @@ DEMO_MIB = 100
 # wavelength's own fit), per sampled wavelength: the time-left estimate.
 # Measured on the bundled PMMA (rough faces, 2 cores, README, 2026-12-15):
 # quick 316 s for the search with the 560 nm fit, 25-45 s per other wavelength,
-# 141 s for the posterior; standard 914 s, 208-352 s, 369 s
-DEMO_COSTS = {"quick": (36.0, 280.0, 140.0), "standard": (290.0, 620.0, 370.0)}
+# 141 s for the posterior (165 s on 2026-12-18, with two moves of the prior's
+# bounds); standard 914 s, 208-352 s, 369 s for the posterior, and an
+# estimated 50 s for two moves (not measured)
+DEMO_COSTS = {"quick": (36.0, 280.0, 165.0), "standard": (290.0, 620.0, 420.0)}
 
 
 class _Stages:
     """The demo's stages on stderr: what runs, the time so far, and an estimate
     of the time left from `cost` (seconds per stage on the 2-core machine of
     the README's table), scaled by this machine's pace once a minute of that
-    estimate has been done."""
+    estimate has been done.  A stage that takes under a fifth of its estimate
+    was found done (a resumed demo) and says nothing of the pace."""
 
     def __init__(self, cost: dict):
-        self.cost, self.t0, self.done_cost = dict(cost), time.perf_counter(), 0.0
+        self.cost, self.t0 = dict(cost), time.perf_counter()
+        self.done_cost = self.spent = 0.0  # estimate and time of the stages that did their work
 
     def start(self, name: str, text: str):
-        self.name = name
-        elapsed = time.perf_counter() - self.t0
-        pace = elapsed / self.done_cost if self.done_cost >= 60 else 1.0
+        self.name, self.began = name, time.perf_counter()
+        pace = self.spent / self.done_cost if self.done_cost >= 60 else 1.0
         left = pace * sum(self.cost.values())
-        print(f"demo: {text} (elapsed {elapsed:.0f} s, about {left / 60:.1f} min left)", file=sys.stderr)
+        print(f"demo: {text} (elapsed {self.began - self.t0:.0f} s, about {left / 60:.1f} min left)", file=sys.stderr)
 
     def finish(self):
-        self.done_cost += self.cost.pop(self.name, 0.0)
+        cost, took = self.cost.pop(self.name, 0.0), time.perf_counter() - self.began
+        if took >= 0.2 * cost:
+            self.done_cost += cost
+            self.spent += took
 
 
 def _demo_costs(preset, n_fit, n_sampled, relief, search) -> dict:

@@ -167,6 +167,18 @@ def _fit_report(path, out) -> str:
     return page
 
 
+def _prior_moves(prior: dict) -> str:
+    """A line on the default box's bounds that moved out (`_sampling.sample_wavelength`)."""
+    moves = prior.get("prior_moves") or []
+    if not moves:
+        return ""
+    said = "; ".join(", ".join(f"{n} {side}" for n, side in m) for m in moves)
+    still = prior.get("prior_pushed") or []
+    tail = f" The posterior still reaches {', '.join(f'{n} {side}' for n, side in still)}." if still else ""
+    return (f"<p>The chain piled against bounds of the default prior box, which moved out and the posterior was redone "
+            f"({html.escape(said)}); the box below is the last.{html.escape(tail)}</p>")
+
+
 def write_report(result: str, out: str | None = None) -> str:
     """Write the figures and report.html (module docstring); returns the page's path."""
     import arviz as az
@@ -228,6 +240,7 @@ def write_report(result: str, out: str | None = None) -> str:
                 "factor profiled out)" if entry.get("shape_plate") else " only") + ".</p>",
             f"<p>Emulator against walks at {emu['points']} points of its box: RMS {emu['rms']:.3f}, max {emu['max']:.3f} relative; "
             f"at {emu['at_posterior']['points']} posterior draws: RMS {emu['at_posterior']['rms']:.3f}.</p>",
+            _prior_moves(entry.get("prior") or {}),
             _table(rows, ["parameter", "median", "68 %", "90 %", "prior", "R-hat", "ESS", "tau", "verdict"]),
             "<h3>Correlations</h3>", _table(corr, [""] + [LABELS[a] for a in names]),
             f"<img src='corner_{tag}.png'><img src='predictive_{tag}.png'>",
