@@ -91,7 +91,9 @@ def sample_dataset(ds, starts: dict, settings: SampleSettings, *, out: str, gamm
                    joint_shape: bool | str = "auto", progress=None, on_stage=None, parallel: int = 1) -> dict:
     """Sample every wavelength of `starts` ({nm: {mu, kappa, g, gamma}}, from a
     point fit) into folder `out` (module docstring).  `gamma` fixes Gamma;
-    `prior` overrides bounds of `Prior.around` ({name: (low, high)}).
+    `prior` overrides bounds of `Prior.around` ({name: (low, high)}); the
+    default bounds of mu, kappa and g's low one move out where the chain
+    piles against them (`sample_wavelength`), the ones given here stay.
     `redo_unconverged`: continue the chains of wavelengths that did not
     converge (with this call's budget: `max_steps`, `target_ess`).
     `joint_shape`: the thinnest plate's normal-incidence BTDF shape joins the
