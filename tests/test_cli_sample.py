@@ -58,11 +58,12 @@ def test_sample_from_data_json_exit_status_resume_and_report(capsys, data_file, 
     assert code == 0
     page = open(rep["report"]).read()
     assert "560 nm" in page and "corner_560nm.png" in page and "Correlations" in page and "integral R and T only" in page
-    # the prior box the chain ran in, and whether its default bounds moved out (the report says so)
-    box = entry["prior"]["prior"]
+    # the prior box the last chain ran in, and whether its default bounds moved out (the report says so)
+    last = more["wavelengths"][0]
+    box = last["prior"]["prior"]
     for k in ("mu", "kappa", "g"):
-        assert box[k][0] <= entry[k]["q05"] <= entry[k]["q95"] <= box[k][1], (k, box[k])
-    assert ("moved out" in page) == bool(entry["prior"]["prior_moves"])
+        assert box[k][0] <= last[k]["q05"] <= last[k]["q95"] <= box[k][1], (k, box[k])
+    assert ("moved out" in page) == bool(last["prior"]["prior_moves"])
     for name in ("corner_560nm.png", "predictive_560nm.png"):
         assert os.path.getsize(os.path.join(out, name)) > 1000
 
