@@ -126,7 +126,8 @@ class Prior:
         valley, and `_sampling.sample_wavelength` moves the bounds the chain
         piles against (`pushed_bounds`, `moved`)."""
         return cls(
-            mu=(mu / 3, mu * 3), kappa=(kappa / 10, min(kappa * 10, 0.5)),
+            mu=(mu / BOUND_STEPS["mu"], mu * BOUND_STEPS["mu"]),
+            kappa=(kappa / BOUND_STEPS["kappa"], min(kappa * BOUND_STEPS["kappa"], KAPPA_MAX)),
             g=(min(0.0, g - 0.2), max(0.97, min(g + 0.05, G_MAX))),
             gamma=(1.0, 4.0) if gamma is None else (gamma, gamma),
         )
@@ -180,9 +181,8 @@ def pushed_bounds(prior: Prior, draws_x: np.ndarray, movable=("mu", "kappa", "g"
     absorption coefficient (and a wider kappa box costs no walks).
 
     Why: with thick plates only the transport mean free path and the
-    absorption are pinned, and mu and g (with kappa, which follows mu at a
-    fixed absorption coefficient) drift along a valley to the box's bounds;
-    a box centred on a point fit that stopped far along it left out the
+    absorption are pinned, and mu and g drift along a valley to the box's
+    bounds; a box centred on a point fit that stopped far along it left out the
     truth, and the mean cosine and kappa excluded it at 90 percent (bundled
     PMMA, standard demo, 2026-12-15)."""
     lo, hi = prior.bounds()

@@ -220,11 +220,11 @@ def sample_wavelength(scene, prior: Prior, start: dict, settings: SampleSettings
             progress(f"emulator vs walks at {report['points']} points: RMS {report['rms']:.3f}, max {report['max']:.3f} relative")
         like = Likelihood.of(scene, emu, settings.scale_max)
         last = attempt == len(names) - 1
-        edges = lambda p: (box_edges_touched(emu, _flat_x(p)), pushed_bounds(prior, _flat_x(p), movable))
+        edges = lambda x: (box_edges_touched(emu, x), pushed_bounds(prior, x, movable))
         post = sample(emu, like, prior, start, settings, checkpoint=os.path.join(folder, f"chain_{name}.npz") if folder else None,
                       progress=(lambda i, k, e: on_stage("sample", i, k)) if on_stage else None,
-                      stop=None if last else (lambda p: any(edges(p))))
-        touched, pushed = edges(post)
+                      stop=None if last else (lambda p: any(edges(_flat_x(p)))))
+        touched, pushed = edges(_flat_x(post))
         if not (touched or pushed) or last:
             break
         for i in {i for i, _ in touched}:
