@@ -12,6 +12,7 @@ jax.config.update("jax_numpy_rank_promotion", "raise")
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 
 from vsjax._cache import enable_compile_cache, make_room_for_programs  # noqa: E402 (after the configuration)
+from vsjax._walk import TAIL_ENV, TAIL_LANES  # noqa: E402
 
 # The workers of one run (and the vsjax processes the tests start, which
 # inherit the variable) share a persistent cache of compiled programs: a
@@ -22,6 +23,21 @@ _RUN = os.environ.get("PYTEST_XDIST_TESTRUNUID") or str(os.getpid())
 _OWN_CACHE = "VSJAX_CACHE_DIR" not in os.environ
 os.environ.setdefault("VSJAX_CACHE_DIR", os.path.join(tempfile.gettempdir(), f"vsjax-test-xla-{_RUN}"))
 enable_compile_cache()
+
+
+# Most tests compile a walk, run it a few times and move on: for them the
+# walk's tail phases (`_walk.py`) cost more compile time than they save
+# (measured on the whole suite: 14:27 without them, 17:25 with).  The run turns
+# them off, and the processes the tests start inherit that; the tests marked
+# `many_walks` (fits, samplers, the long jobs of the command line) keep them,
+# as users' runs do.  The counts are the same either way (test_forward.py).
+os.environ.setdefault(TAIL_ENV, "off")
+
+
+@pytest.fixture(autouse=True)
+def _tail_phases(request, monkeypatch):
+    if request.node.get_closest_marker("many_walks"):
+        monkeypatch.setenv(TAIL_ENV, str(TAIL_LANES))
 
 
 def pytest_sessionfinish(session):

@@ -31,6 +31,7 @@ def _run(capsys, argv):
     return code, (json.loads(cap.out) if "--json" in argv and code in (0, EXIT_NOT_CONVERGED) else cap.err)
 
 
+@pytest.mark.many_walks
 def test_sample_from_data_json_exit_status_resume_and_report(capsys, data_file, tmp_path):
     out = str(tmp_path / "post")
     # the BTDF shape is left out here (the CI budget): test_posterior covers it, with its predictive rings

@@ -283,6 +283,7 @@ def test_round_trip_within_the_mc_uncertainty(sphere_data):
     assert fit.status == "converged" and np.isfinite(fit.phi)
 
 
+@pytest.mark.many_walks
 def test_gamma_search_on_thin_plates_excludes_the_wrong_gamma():
     """Plates of h/mu 2 and 3, where the normal-incidence BTDF shape feels Gamma
     (the fit issue's numbers), Gamma 2.5, data without added noise: the search
@@ -315,6 +316,7 @@ def test_gamma_search_on_thin_plates_excludes_the_wrong_gamma():
     assert float(res["gamma"].values[0]) == gs["gamma"]
 
 
+@pytest.mark.many_walks
 def test_resume_after_interruptions_in_the_gamma_search_and_between_wavelengths(sphere_data, tmp_path, monkeypatch):
     """A run interrupted inside the Gamma search (after two of its inner fits),
     resumed and interrupted again after its first wavelength, then resumed to
@@ -398,6 +400,7 @@ IAD_TRUTH = dict(mu=0.1, kappa=0.1, g=0.5)
 IAD_PLATES = {"b1": 0.1, "b2": 0.2, "b4": 0.4}  # optical thicknesses 1, 2, 4
 
 
+@pytest.mark.many_walks
 def test_fit_of_adding_doubling_integrals():
     """Integral-only data (R, T of 3 plates x 4 angles, smooth faces, Gamma 1.5)
     computed by iadpython (tests/iad_reference.py) are fitted back to the

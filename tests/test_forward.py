@@ -130,15 +130,44 @@ def test_beer_lambert_without_interfaces(incidence):
 
 
 def test_same_seed_bitwise_and_lanes_do_not_matter():
-    """The same seed gives bitwise-equal counts, whatever the lane width (each
-    photon's walk depends only on its index); another seed gives other counts."""
+    """The same seed gives bitwise-equal counts, whatever the lane width or the
+    tail phases (each photon's walk depends only on its index); the angular
+    sums, added in another order, agree to rounding; another seed gives other
+    counts."""
     args = (jnp.asarray(10.0), jnp.asarray(1.495), jnp.asarray(0.9), vsjax.HenyeyGreenstein(jnp.asarray(0.75)))
-    run = lambda lanes, seed: eqx.filter_jit(walk)(Walk(n_photons=5000, n_steps=STEPS, lanes=lanes), *args, jax.random.key(seed), jnp.asarray(0.0))
+    grid = vsjax.AngularGrid(theta_edges=(0.0, 30.0, 60.0, 90.0), phi_edges=(0.0, 180.0))
+
+    def run(lanes, seed, tail_lanes=32):
+        config = Walk(n_photons=5000, n_steps=STEPS, lanes=lanes, grid=grid, tail_lanes=tail_lanes)
+        return eqx.filter_jit(walk)(config, *args, jax.random.key(seed), jnp.asarray(0.0))
+
     a, b, c, d = run(4096, 0), run(4096, 0), run(512, 0), run(4096, 1)
     np.testing.assert_array_equal(np.asarray(a.counts), np.asarray(b.counts))
     np.testing.assert_array_equal(np.asarray(a.counts), np.asarray(c.counts))
     assert float(a.steps) == float(c.steps)
     assert not np.array_equal(np.asarray(a.counts), np.asarray(d.counts))
+    for tail_lanes in (0, 256):  # no tail phases; wider ones
+        e = run(4096, 0, tail_lanes)
+        np.testing.assert_array_equal(np.asarray(a.counts), np.asarray(e.counts))
+        assert float(a.steps) == float(e.steps)
+        np.testing.assert_allclose(np.asarray(e.angular), np.asarray(a.angular), rtol=1e-12)
+    with pytest.raises(ValueError, match="tail_lanes"):
+        Walk(tail_lanes=-1)
+
+
+def test_tail_lanes_from_the_environment(monkeypatch):
+    """`VSJAX_TAIL_LANES` sets `Walk.tail_lanes`'s default; a bad value names the variable."""
+    from vsjax._walk import TAIL_ENV, TAIL_LANES, tail_lanes_from_env
+
+    monkeypatch.delenv(TAIL_ENV, raising=False)
+    assert tail_lanes_from_env() == TAIL_LANES
+    for value, lanes in (("off", 0), ("64", 64)):
+        monkeypatch.setenv(TAIL_ENV, value)
+        assert tail_lanes_from_env() == lanes == Walk().tail_lanes
+    for bad in ("0", "-3", "many"):
+        monkeypatch.setenv(TAIL_ENV, bad)
+        with pytest.raises(ValueError, match=TAIL_ENV):
+            Walk()
 
 
 def test_batch_equals_loop():
@@ -201,6 +230,7 @@ def _second_difference_ratio(values, stderr):
     return float(np.sqrt(np.mean(d2**2)) / stderr)
 
 
+@pytest.mark.many_walks
 def test_common_random_numbers_make_the_estimate_smooth():
     """On 21 nearby values of mu, g and kappa the same-seed estimate of R is smooth:
     the RMS second difference is far below the standard error (independent seeds

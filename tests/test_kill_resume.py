@@ -108,6 +108,7 @@ def _fit_values(path):
         return {k: f[k].values.copy() for k in ("mu", "kappa", "g", "phi", "done")}
 
 
+@pytest.mark.many_walks
 def test_demo_killed_at_random_moments_resumes_to_the_same_result(data_file, tmp_path, compile_once):
     argv = ["demo", "--data", data_file, *FIT, "--wavelengths", "560", "--sample-wavelengths", "560",
             "--ess", "60", "--max-steps", "600", "--walkers", "16", "--no-modes"]

@@ -327,6 +327,7 @@ def test_prior_bounds_the_chain_piles_against_move_out():
     assert moved.gamma == prior.gamma
 
 
+@pytest.mark.many_walks
 def test_a_prior_that_cuts_the_posterior_is_moved_until_it_holds_the_truth(data, tmp_path):
     """A default box centred on a start far from the truth (mu 0.065 against
     0.1, its high bound 0.075): the chain piles against that bound, the bound

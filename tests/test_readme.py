@@ -9,6 +9,8 @@ import shutil
 import subprocess
 import sys
 
+import pytest
+
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 
 
@@ -19,6 +21,7 @@ def _section_commands(title: str) -> list[list[str]]:
     return [shlex.split(line) for b in blocks for line in b.splitlines() if line.startswith(".venv/bin/vsjax ")]
 
 
+@pytest.mark.many_walks
 def test_own_measurements_commands_as_written(tmp_path):
     commands = _section_commands("Your own measurements")
     assert [c[1] for c in commands] == ["validate", "fit"]

@@ -44,6 +44,12 @@ NOTE: choices, measured on the paper's PMMA plate (tau = 10, n = 1.495, g = 0.75
   are left the active lanes are gathered into a narrower array (phases of
   decreasing width), so the long tail of the walk-length distribution does not
   keep every lane busy.  Memory is bounded by the lane count for any photon count.
+  Each phase is one more copy of the step in the compiled program: the tail
+  phases cost compile time once (measured, 12 rough-faced cases of 5000
+  photons: 15.6 s against 10.6 s without them) and save walk time on every call
+  (1.9 s against 6.0 s).  `Walk.tail_lanes` (environment `VSJAX_TAIL_LANES`)
+  sets the narrowest phase or turns them off, for jobs that compile many
+  programs and walk each a few times.  The counts are the same either way.
 - One step is either a face hit or an interaction (the next free path is drawn
   afresh after a reflection: exponential paths are memoryless).
 - Smoothness for the fits: with the same key, 21 values of mu spaced 0.3 percent
@@ -63,6 +69,9 @@ photons start at the front face with weight 1 (or, behind a smooth front, with
 the weight 1 - R_F of the refracted beam).
 """
 
+
+import dataclasses
+import os
 
 import equinox as eqx
 import jax
@@ -89,7 +98,21 @@ MEASURED_FRONT, MEASURED_BACK = 4, 5
 _NU_POLE = 0.99999
 
 _NARROWING = 4  # each tail phase has 1/4 of the lanes of the one before
-_MIN_LANES = 32
+TAIL_LANES = 32  # the narrowest tail phase
+TAIL_ENV = "VSJAX_TAIL_LANES"
+
+
+def tail_lanes_from_env() -> int:
+    """`Walk.tail_lanes`'s default: `TAIL_LANES`, or the environment's
+    `VSJAX_TAIL_LANES` (a count of lanes >= 1, or "off": no tail phases)."""
+    value = os.environ.get(TAIL_ENV, "").strip().lower()
+    if not value:
+        return TAIL_LANES
+    if value == "off":
+        return 0
+    if not value.isdigit() or int(value) < 1:
+        raise ValueError(f"{TAIL_ENV} = {value!r} must be a count of lanes >= 1 or 'off'")
+    return int(value)
 
 
 class AngularGrid(eqx.Module):
@@ -132,6 +155,7 @@ class Walk(eqx.Module):
     back: AbstractFace = Smooth()
     devices: int = 1
     keep_capped: bool = False
+    tail_lanes: int = dataclasses.field(default_factory=tail_lanes_from_env)
 
     def __check_init__(self):
         for name in ("n_photons", "n_steps", "lanes", "block"):
@@ -140,6 +164,8 @@ class Walk(eqx.Module):
                 raise ValueError(f"{name} = {v!r} must be an integer >= 1")
         if self.precision not in ("float32", "float64"):
             raise ValueError(f"precision = {self.precision!r} must be 'float32' or 'float64'")
+        if not isinstance(self.tail_lanes, int) or isinstance(self.tail_lanes, bool) or self.tail_lanes < 0:
+            raise ValueError(f"tail_lanes = {self.tail_lanes!r} must be an integer >= 0 (0: no tail phases)")
         if self.keep_capped and self.devices != 1:
             raise ValueError(f"keep_capped: walks are continued on one device, not devices = {self.devices}")
         check_devices(self.devices)
@@ -173,6 +199,9 @@ Walk.__init__.__doc__ = """**Arguments:**
 - `keep_capped`: `walk` also returns the photons still inside at the step cap
   (`Capped`, room for `n_photons`), so that a further walk can continue them
   (`resume`); one device only.
+- `tail_lanes`: the narrowest of the tail phases the active lanes are gathered
+  into as photons finish (0: none, one loop at full width: a smaller program,
+  slower walks); default `tail_lanes_from_env()`.
 """
 
 
@@ -608,7 +637,7 @@ def walk(
 
     width = min(config.lanes, config.n_photons)
     widths = [width]
-    while widths[-1] // _NARROWING >= _MIN_LANES:
+    while config.tail_lanes and widths[-1] // _NARROWING >= config.tail_lanes:
         widths.append(widths[-1] // _NARROWING)
     widths.append(0)  # the last phase runs until no photon is left
 
