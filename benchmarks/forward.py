@@ -5,6 +5,7 @@ writes benchmarks/results/forward.json.
     python benchmarks/forward.py            # full (about 5 minutes on 2 cores)
     python benchmarks/forward.py --quick    # reduced grid (about 1 minute)
     python benchmarks/forward.py --variants # only the scene-variant table
+    python benchmarks/forward.py --tails    # only the tail-phase table (about 3 minutes)
     XLA_FLAGS=--xla_force_host_platform_device_count=2 python benchmarks/forward.py --devices
                                             # photons shared out across devices
 
@@ -188,6 +189,25 @@ def scene_variants(photons=200_000):
     return rows
 
 
+def tail_phases(photon_counts=(5_000, 20_000), settings=(32, 128, 512, 0)):
+    """Compile and walk time of the paper's 12 configurations (Beckmann 0.05
+    faces, Gamma 2.4, float32, the bundled PMMA's mean free path) for each
+    `Walk.tail_lanes`: the tail phases cost compile time once and save walk
+    time on every call."""
+    face = vsjax.Rough(vsjax.Beckmann(0.05))
+    cases = [dict(thickness=h, n=1.495, mu=0.125, kappa=0.0015, g=0.89, gamma=2.4, incidence=a)
+             for h in PAPER_PLATES_MM for a in PAPER_ANGLES]
+    rows = []
+    for photons in photon_counts:
+        for tail_lanes in settings:
+            run = lambda: _estimate.forward_batch(cases, photons=photons, steps=3000, precision="float32", front=face,
+                                                  back=face, tail_lanes=tail_lanes)[0].R
+            _, compile_s, run_s = timed(run)
+            rows.append(dict(photons=photons, tail_lanes=tail_lanes, compile_s=compile_s, run_s=run_s))
+            print(f"{photons:8d} photons  tail_lanes {tail_lanes:4d}  compile {compile_s:5.1f} s  walk {run_s:5.2f} s")
+    return rows
+
+
 def device_scaling(photons=1_000_000):
     """The PMMA plate with its photons shared out across 1..D JAX devices (on a
     CPU: XLA_FLAGS=--xla_force_host_platform_device_count=D)."""
@@ -226,8 +246,17 @@ def main():
                         "or scene_variants.json with --variants)")
     parser.add_argument("--variants", action="store_true", help="only the scene-variant table")
     parser.add_argument("--devices", action="store_true", help="only the device-scaling table (results/devices.json)")
+    parser.add_argument("--tails", action="store_true", help="only the tail-phase table (results/tails.json)")
     args = parser.parse_args()
     results = os.path.join(os.path.dirname(__file__), "results")
+    if args.tails:
+        out = args.out or os.path.join(results, "tails.json")
+        rows = tail_phases()
+        with open(out, "w") as f:
+            json.dump(dict(benchmark="tail_phases", vsjax_version=vsjax.__version__, jax_version=jax.__version__,
+                           cpu_model=_cpu_model(), date=time.strftime("%Y-%m-%d"), rows=rows), f, indent=1)
+        print(f"wrote {out}")
+        return
     if args.devices:
         out = args.out or os.path.join(results, "devices.json")
         rows = device_scaling()

@@ -218,14 +218,15 @@ def check_forward_args(thickness, n, mu, kappa, g, gamma, incidence, photons, st
         check_count("steps", steps)
 
 
-def _walk_config(photons, steps, lanes, grid, incidence, precision, front, back, devices=1) -> Walk:
+def _walk_config(photons, steps, lanes, grid, incidence, precision, front, back, devices=1, tail_lanes=None) -> Walk:
     auto = steps == "auto"
+    tails = {} if tail_lanes is None else dict(tail_lanes=tail_lanes)
     if auto and devices > 1:
         raise ValueError(f"steps = 'auto' continues walks on one device; devices = {devices} needs a number of steps")
     return Walk(
         n_photons=photons, n_steps=AUTO_MAX_STEPS if auto else steps, lanes=lanes, grid=grid,
         track_azimuth=grid is not None and bool(np.any(np.asarray(incidence) > 0)),
-        precision=precision, front=front, back=back, devices=devices, keep_capped=auto,
+        precision=precision, front=front, back=back, devices=devices, keep_capped=auto, **tails,
     )
 
 
@@ -315,6 +316,7 @@ def forward_batch(
     back=Smooth(),
     streams: list[int] | None = None,
     devices: int = 1,
+    tail_lanes: int | None = None,
 ) -> list[Estimate]:
     """Many forward models in one compiled call, with common random numbers.
 
@@ -327,6 +329,8 @@ def forward_batch(
     cases are smooth); or one integer in [0, 2**31) per case, case i walking with
     `fold_in(key, streams[i])` (cases that stand for separate measurements get
     independent MC errors; a shared error would look like a parameter change).
+    `tail_lanes`: `Walk.tail_lanes` (None: its default; 0 compiles faster and
+    walks slower, for a call made once).
 
     **Returns:** one `Estimate` per case, in order.
     """
@@ -357,7 +361,7 @@ def forward_batch(
         full.append(c)
     col = {k: np.asarray([c[k] for c in full], dtype=float) for k in CASE_FIELDS}
     make_room_for_programs()
-    config = _walk_config(max(counts), steps, lanes, grid, col["incidence"], precision, front, back, devices)
+    config = _walk_config(max(counts), steps, lanes, grid, col["incidence"], precision, front, back, devices, tail_lanes)
     dtype = config.dtype
     tau = jnp.asarray(col["thickness"] / col["mu"], dtype)
     nu_in = jnp.asarray(np.cos(np.radians(col["incidence"])), dtype)

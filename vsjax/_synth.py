@@ -201,6 +201,7 @@ def synthesize(
     declared_rel_accuracy: float = 0.07,
     provenance: str = "virtual sample (vsjax synth)",
     progress: Callable[[str], None] | None = None,
+    tail_lanes: int | None = None,
 ):
     """A virtual measurement of a material (see the module docstring).
 
@@ -208,7 +209,8 @@ def synthesize(
     number, an array (one per wavelength) or a function of the wavelength in nm;
     `wavelength_nm`; `thickness_mm` {plate: h}; `n` a number or a function of
     the wavelength; the faces; the goniometer (default `default_goniometer()`);
-    which incidences have BRDF and BTDF; the noise; MC settings.
+    which incidences have BRDF and BTDF; the noise; MC settings (`tail_lanes`:
+    `forward_batch`'s).
 
     **Returns:** an `xarray.Dataset`.
     """
@@ -252,6 +254,7 @@ def synthesize(
             ests = forward_batch(
                 cases, photons=photons, steps=steps, seed=seed, precision=precision, grid=grid,
                 front=front, back=back, streams=[measurement_stream(thickness_mm[p], w, a) for p in plates],
+                tail_lanes=tail_lanes,
             )
             for i, e in enumerate(ests):
                 R[i, j, k], T[i, j, k] = float(e.R), float(e.T)

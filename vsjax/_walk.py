@@ -46,8 +46,8 @@ NOTE: choices, measured on the paper's PMMA plate (tau = 10, n = 1.495, g = 0.75
   keep every lane busy.  Memory is bounded by the lane count for any photon count.
   Each phase is one more copy of the step in the compiled program: the tail
   phases cost compile time once (measured, 12 rough-faced cases of 5000
-  photons: 15.6 s against 10.6 s without them) and save walk time on every call
-  (1.9 s against 6.0 s).  `Walk.tail_lanes` (environment `VSJAX_TAIL_LANES`)
+  photons: 11-13 s against 2.3-2.8 s without them) and save walk time on every
+  call (1.6-1.9 s against 6.3-6.9 s).  `Walk.tail_lanes` (environment `VSJAX_TAIL_LANES`)
   sets the narrowest phase or turns them off, for jobs that compile many
   programs and walk each a few times.  The counts are the same either way.
 - One step is either a face hit or an interaction (the next free path is drawn
@@ -98,7 +98,11 @@ MEASURED_FRONT, MEASURED_BACK = 4, 5
 _NU_POLE = 0.99999
 
 _NARROWING = 4  # each tail phase has 1/4 of the lanes of the one before
-TAIL_LANES = 32  # the narrowest tail phase
+# the narrowest tail phase.  Measured (`benchmarks/forward.py --tails`, the
+# paper's 12 configurations, rough faces): 128 compiles 1-6 s faster than 32
+# (a copy of the step less) but walks 5000 photons 4-24 percent slower, which
+# a fit's hundreds of walks pay many times over; at 2e4 photons it is as fast
+TAIL_LANES = 32
 TAIL_ENV = "VSJAX_TAIL_LANES"
 
 

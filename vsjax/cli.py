@@ -457,9 +457,10 @@ def _demo_costs(preset, n_fit, n_sampled, relief, search) -> dict:
                 sample=per_sample * n_sampled, report=10.0 + 5.0 * n_sampled)
 
 
-def _model_distributions(res, ds, wl, front, back, photons):
+def _model_distributions(res, ds, wl, front, back, photons, tail_lanes=None):
     """The fitted model's BRDF and BTDF on the dataset's instrument at `wl` (the
-    paper's figure 2 analogue): a virtual measurement without noise."""
+    paper's figure 2 analogue): a virtual measurement without noise.
+    `tail_lanes`: `Walk.tail_lanes`."""
     from ._dataset import host_index
     from ._objective import goniometer_for
     from ._synth import synthesize
@@ -469,7 +470,7 @@ def _model_distributions(res, ds, wl, front, back, photons):
     plates = {str(p): float(h) for p, h in zip(ds["plate"].values, ds["thickness_mm"].values)}
     inc = [float(x) for x in ds["incidence_deg"].values]
     return synthesize(fitted, [wl], plates, n=float(host_index(ds, wl)), front=front, back=back, goniometer=goniometer_for(ds),
-                      brdf_incidences=[a for a in inc if a > 0], btdf_incidences=inc, photons=photons, steps=4000)
+                      brdf_incidences=[a for a in inc if a > 0], btdf_incidences=inc, photons=photons, steps=4000, tail_lanes=tail_lanes)
 
 
 def _demo(args) -> int:
@@ -532,7 +533,11 @@ def _demo(args) -> int:
     figures = list(panels)
     if not all(os.path.exists(os.path.join(out, f)) for f in figures):  # else drawn before, from this same fit
         more = 1 if args.preset == "quick" else 4  # the fit's photons, or four times (smoother lines)
-        model = _model_distributions(res, ds, centre, front, back, photons=more * _fit_settings(args).photons)
+        # each program walks once: at the quick preset's photons compiling
+        # outweighs walking, and without the tail phases it takes 16 s, not 28 s
+        # (bundled PMMA); with more photons the walks outweigh it
+        tails = 0 if args.preset == "quick" else None
+        model = _model_distributions(res, ds, centre, front, back, photons=more * _fit_settings(args).photons, tail_lanes=tails)
         for name, (plate, q) in panels.items():
             save_figure(plot_fit_distributions(ds, model, plate, centre, q, log=True), os.path.join(out, name), 110)
     stages.finish()
