@@ -27,7 +27,8 @@ enable_compile_cache()
 
 # Most tests compile a walk, run it a few times and move on: for them the
 # walk's tail phases (`_walk.py`) cost more compile time than they save
-# (measured on the whole suite: 14:27 without them, 17:25 with).  The run turns
+# (measured on the whole suite, 2 cores, 2026-12-18: 17:25 with them
+# everywhere, 14:27 with none, 11:23 as here).  The run turns
 # them off, and the processes the tests start inherit that; the tests marked
 # `many_walks` (fits, samplers, the long jobs of the command line) keep them,
 # as users' runs do.  The counts are the same either way (test_forward.py).
