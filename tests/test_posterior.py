@@ -302,6 +302,11 @@ def test_intervals_tied_to_a_parameter_the_data_leave_open_are_marked_conditiona
     v = {k: post.summary[k].get("verdict", "") for k in post.summary}
     assert v["mu"].startswith("undetermined"), v
     assert v["kappa"].startswith("constrained") and v["kappa"].endswith("conditional on the prior's range of mu, which the data leave open"), v
+    # a log-uniform parameter's verdict says what factor its interval spans
+    factor = float(v["kappa"].split("a factor ")[1].split(" ")[0])
+    q05, q95 = np.quantile(chain[..., 3], [0.05, 0.95])
+    assert factor == pytest.approx(np.exp(q95 - q05), rel=2e-3), v
+    assert "a factor" not in v["g"] + v["gamma"], v
     assert "conditional" not in v["g"] + v["gamma"] + v["mean_cosine"], v
 
 

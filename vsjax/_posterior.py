@@ -761,11 +761,14 @@ def _ess(draws: dict, names) -> dict:
     return {k: float(ess[k]) for k in names}
 
 
-def _verdict(x, lo, hi) -> str:
+def _verdict(x, lo, hi, log: bool = False) -> str:
     """Is a free parameter constrained by the data, undetermined (its 90
     percent interval spans most of the prior) or pushed against a bound (in
-    coordinates x, flat prior on [lo, hi])?  "Constrained" says only that the
-    data narrow it: the interval says how much."""
+    coordinates x, flat prior on [lo, hi]; `log`: x is the log of the
+    parameter)?  "Constrained" says only that the data narrow it, and a prior
+    whose bounds moved out may be wide: for mu and kappa the verdict also says
+    what factor the interval spans (0.030-0.59 mm read "constrained" on the
+    bundled PMMA, 2026-12-18)."""
     w = hi - lo
     near_lo, near_hi = np.mean(x < lo + 0.05 * w), np.mean(x > hi - 0.05 * w)
     if near_lo > 0.15 or near_hi > 0.15:
@@ -773,7 +776,8 @@ def _verdict(x, lo, hi) -> str:
     q05, q95 = np.quantile(x, [0.05, 0.95])
     if q95 - q05 > 0.75 * w:
         return "undetermined: the 90 percent interval spans most of the prior"
-    return "constrained: the 90 percent interval is narrower than the prior"
+    span = f", a factor {math.exp(q95 - q05):.3g} from end to end," if log else ""
+    return f"constrained: the 90 percent interval{span} is narrower than the prior"
 
 
 # a parameter correlated beyond this with one the data leave to the prior has
@@ -902,7 +906,7 @@ def summarize(chain, log_prob, acceptance, prior: Prior, settings: SampleSetting
             entry.update(r_hat=float(rhat[k]), ess=ess[k], tau=float(tau) * settings.thin)
             if k in xs:
                 i = PARAMS.index(k)
-                entry["verdict"] = _verdict(xs[k].ravel(), lo[i], hi[i])
+                entry["verdict"] = _verdict(xs[k].ravel(), lo[i], hi[i], LOG[i])
         summary[k] = entry
     M = np.array([draws[k].ravel() for k in free_names])
     corr = np.corrcoef(M) if len(free_names) > 1 else np.ones((1, 1))
