@@ -30,6 +30,23 @@ def test_forward_json_has_every_key_and_settings(capsys):
     assert s["thickness"] == 1.55 and s["gamma"] == 1.5 and s["precision"] == "float64"
 
 
+def test_one_forward_walks_without_tail_phases_unless_told(capsys, monkeypatch):
+    """`vsjax forward` of one case walks once: no tail phases (a smaller
+    program), unless `VSJAX_TAIL_LANES` is set; the numbers are the same (the
+    counts do not depend on it)."""
+    from vsjax import _estimate
+    from vsjax._walk import TAIL_ENV
+
+    seen, real = [], _estimate.forward_batch
+    monkeypatch.setattr(_estimate, "forward_batch", lambda *a, **k: seen.append(k["tail_lanes"]) or real(*a, **k))
+    monkeypatch.delenv(TAIL_ENV, raising=False)
+    once = _json(capsys, ["forward", *PLATE, *SMALL, "--json"])
+    monkeypatch.setenv(TAIL_ENV, "32")
+    told = _json(capsys, ["forward", *PLATE, *SMALL, "--json"])
+    assert seen == [0, None]
+    assert once["R"] == told["R"] and once["T"] == told["T"]
+
+
 def test_forward_auto_meets_its_target(capsys):
     """`--preset auto`: more photons than the pilot's 10 000, as many as bring the
     relative standard errors of R and T under --target; the walks capped at the

@@ -266,6 +266,7 @@ def forward(
     stream: int | None = None,
     devices: int = 1,
     target: float = 0.007,
+    tail_lanes: int | None = None,
 ) -> Estimate:
     """One forward model of a plate.
 
@@ -281,7 +282,8 @@ def forward(
     BRDF/BTDF, or None),
     `stream` (None: the seed's key; an integer: `fold_in(key, stream)`, as
     `forward_batch`'s `streams`), `devices` (JAX devices sharing the photons;
-    the same counts as on one, angular tallies equal to rounding).
+    the same counts as on one, angular tallies equal to rounding), `tail_lanes`
+    (`forward_batch`'s).
 
     **Returns:** an `Estimate`.
     """
@@ -290,7 +292,7 @@ def forward(
     case = dict(thickness=thickness, n=n, mu=mu, kappa=kappa, g=g, gamma=gamma, incidence=incidence)
     run = lambda count: forward_batch(
         [case], photons=count, steps=steps, seed=seed, precision=precision, grid=grid, lanes=lanes,
-        front=front, back=back, streams=None if stream is None else [stream], devices=devices,
+        front=front, back=back, streams=None if stream is None else [stream], devices=devices, tail_lanes=tail_lanes,
     )[0]
     if photons != "auto":
         return run(photons)

@@ -97,8 +97,16 @@ def _settings(case: dict, preset: str) -> dict:
     return {**case, "preset": preset, "vsjax_version": __version__, "engine": "recycled-lane MC, forced first collision"}
 
 
-def _run_forward(case: dict, preset: str) -> dict:
+def _run_forward(case: dict, preset: str, once: bool = False) -> dict:
+    """`once`: the process walks this one case and exits, so its walk runs
+    without the tail phases (`Walk.tail_lanes`) unless `VSJAX_TAIL_LANES` says
+    otherwise: `vsjax forward` of the PMMA plate took 12.9 s against 20.8 s
+    with Beckmann 0.1 faces, 7.2 s against 11.1 s with smooth ones (100k
+    photons, 2 cores, 2026-12-18)."""
+    import os
+
     from . import forward
+    from ._walk import TAIL_ENV
 
     p = PRESETS[preset]
     photons = case["photons"] if case.get("photons") is not None else p.photons
@@ -115,6 +123,7 @@ def _run_forward(case: dict, preset: str) -> dict:
             case["thickness"], case["n"], case["mu"], case["kappa"], case["g"], case["gamma"], case["incidence"],
             photons=photons, steps=steps, seed=case["seed"], precision=case["precision"], front=front, back=back,
             devices=case["devices"], target=case["target"],
+            tail_lanes=0 if once and steps != "auto" and TAIL_ENV not in os.environ else None,
         )
     except ValueError as err:
         raise UsageError(str(err)) from None
@@ -183,7 +192,7 @@ def _forward(args) -> int:
                 _print_human(r)
                 print()
         return 0
-    result = _run_forward(defaults, args.preset)
+    result = _run_forward(defaults, args.preset, once=True)
     if args.json:
         print(json.dumps(result))
     else:
