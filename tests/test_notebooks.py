@@ -27,15 +27,17 @@ def test_every_source_has_its_notebook_up_to_date():
         assert built == stored, f"{src.name}: rebuild with python notebooks/src/build.py"
 
 
-# notebooks 1-3 take 40 s to two minutes each on 2 cores; the suite runs them
-# when VSJAX_SLOW=1 (the 15-minute CI budget), notebook 4 always
-SLOW = {"1_forward_model.ipynb", "2_paper_procedure.ipynb", "3_uncertainty.ipynb"}
+# notebooks 2 and 3 (fits, posteriors: many walks, so with the tail phases)
+# take 64 s and 281 s side by side on 2 cores; the suite runs them when
+# VSJAX_SLOW=1 (the 15-minute CI budget).  Notebooks 1 and 4 always: 1, whose
+# walks each run a few times, takes 25 s without the tail phases (40 s with)
+SLOW = {"2_paper_procedure.ipynb", "3_uncertainty.ipynb"}
 
 
-@pytest.mark.parametrize("name", NOTEBOOKS)
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.many_walks) if n in SLOW else n for n in NOTEBOOKS])
 def test_notebook_runs(name):
     if name in SLOW and os.environ.get("VSJAX_SLOW") != "1":
-        pytest.skip("40 s to 2 minutes: run with VSJAX_SLOW=1")
+        pytest.skip("1-5 minutes: run with VSJAX_SLOW=1")
 
     # in a process of its own: the kernel client (zmq, tornado, threads) and the
     # notebook's compiled programs stay out of the test worker
