@@ -30,7 +30,7 @@ from ._cache import make_room_for_programs
 from ._interface import Smooth
 from ._phase import AbstractPhase, GeneralizedHG, HenyeyGreenstein
 from ._slab import check_count, check_range
-from ._walk import BACK, FRONT, INSIDE, LOST, MEASURED_BACK, MEASURED_FRONT, AngularGrid, Walk, WalkTally, walk
+from ._walk import BACK, FRONT, INSIDE, LOST, MEASURED_BACK, MEASURED_FRONT, AngularGrid, Walk, WalkTally, tail_lanes_from_env, walk
 
 SCALARS = ("R", "T", "R_specular", "T_direct", "A", "residual")
 
@@ -220,13 +220,13 @@ def check_forward_args(thickness, n, mu, kappa, g, gamma, incidence, photons, st
 
 def _walk_config(photons, steps, lanes, grid, incidence, precision, front, back, devices=1, tail_lanes=None) -> Walk:
     auto = steps == "auto"
-    tails = {} if tail_lanes is None else dict(tail_lanes=tail_lanes)
     if auto and devices > 1:
         raise ValueError(f"steps = 'auto' continues walks on one device; devices = {devices} needs a number of steps")
     return Walk(
         n_photons=photons, n_steps=AUTO_MAX_STEPS if auto else steps, lanes=lanes, grid=grid,
         track_azimuth=grid is not None and bool(np.any(np.asarray(incidence) > 0)),
-        precision=precision, front=front, back=back, devices=devices, keep_capped=auto, **tails,
+        precision=precision, front=front, back=back, devices=devices, keep_capped=auto,
+        tail_lanes=tail_lanes_from_env() if tail_lanes is None else tail_lanes,
     )
 
 

@@ -119,6 +119,12 @@ def tail_lanes_from_env() -> int:
     return int(value)
 
 
+def tail_lanes_once() -> int | None:
+    """For a program walked once (a process that walks one case and exits): no
+    tail phases (0), unless `VSJAX_TAIL_LANES` is set (None: `Walk`'s default)."""
+    return None if TAIL_ENV in os.environ else 0
+
+
 class AngularGrid(eqx.Module):
     """Exit-direction bins: polar angle theta from the outward normal, azimuth phi
     from the plane of incidence (0 = forward side), both in degrees; phi in [0, 180]

@@ -103,10 +103,8 @@ def _run_forward(case: dict, preset: str, once: bool = False) -> dict:
     otherwise: `vsjax forward` of the PMMA plate took 12.9 s against 20.8 s
     with Beckmann 0.1 faces, 7.2 s against 11.1 s with smooth ones (100k
     photons, 2 cores, 2026-12-18)."""
-    import os
-
     from . import forward
-    from ._walk import TAIL_ENV
+    from ._walk import tail_lanes_once
 
     p = PRESETS[preset]
     photons = case["photons"] if case.get("photons") is not None else p.photons
@@ -123,7 +121,7 @@ def _run_forward(case: dict, preset: str, once: bool = False) -> dict:
             case["thickness"], case["n"], case["mu"], case["kappa"], case["g"], case["gamma"], case["incidence"],
             photons=photons, steps=steps, seed=case["seed"], precision=case["precision"], front=front, back=back,
             devices=case["devices"], target=case["target"],
-            tail_lanes=0 if once and steps != "auto" and TAIL_ENV not in os.environ else None,
+            tail_lanes=tail_lanes_once() if once and steps != "auto" else None,
         )
     except ValueError as err:
         raise UsageError(str(err)) from None
@@ -545,7 +543,9 @@ def _demo(args) -> int:
         # each program walks once: at the quick preset's photons compiling
         # outweighs walking, and without the tail phases it takes 16 s, not 28 s
         # (bundled PMMA); with more photons the walks outweigh it
-        tails = 0 if args.preset == "quick" else None
+        from ._walk import tail_lanes_once
+
+        tails = tail_lanes_once() if args.preset == "quick" else None
         model = _model_distributions(res, ds, centre, front, back, photons=more * _fit_settings(args).photons, tail_lanes=tails)
         for name, (plate, q) in panels.items():
             save_figure(plot_fit_distributions(ds, model, plate, centre, q, log=True), os.path.join(out, name), 110)
