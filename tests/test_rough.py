@@ -170,6 +170,34 @@ def test_visible_normals_follow_the_visible_distribution():
             assert np.all(m[0] * v[0] + m[2] * v[2] >= -1e-12)
 
 
+def test_beckmann_visible_slope_solves_its_cdf():
+    """The slope along the view solves C(p) = u C(c) (c = cot theta, see
+    `Beckmann._unit_visible_slopes`), against scipy's brentq in float64 at the
+    same (float-rounded) inputs, for c from 1e-3 to 1e6 and u from 1e-6 to
+    1 - 1e-6.  Bounds: float64 to 1e-8 (measured 2.3e-10); float32 to the
+    rounding of the CDF, which the old 12-step Newton-bisection also reached
+    (99.9 percent within 8e-6, the rest within 1e-3 where the CDF is flat)."""
+    from scipy.optimize import brentq
+    from scipy.special import erf
+
+    rng = np.random.default_rng(3)
+    n = 2000
+    c = np.exp(rng.uniform(math.log(1e-3), math.log(1e6), n))
+    u = rng.uniform(1e-6, 1 - 1e-6, n)
+    for dt, worst, most in ((jnp.float64, 1e-8, 1e-8), (jnp.float32, 2e-3, 2e-5)):
+        nu_in, u_in = jnp.asarray(c / np.sqrt(1 + c * c), dt), jnp.asarray(u, dt)
+        p, _ = eqx.filter_jit(vsjax.Beckmann(1.0)._unit_visible_slopes)(nu_in, u_in, u_in)
+        nu_, u_ = np.asarray(nu_in, float), np.asarray(u_in, float)
+        c_ = np.minimum(nu_ / np.maximum(np.sqrt(np.maximum(1 - nu_ * nu_, 0)), 1e-12), 1e6)
+        want = []
+        for ci, ui in zip(c_, u_):
+            cdf = lambda p, ci=ci: 0.5 * ci * (1 + erf(p)) + math.exp(-p * p) / (2 * math.sqrt(math.pi))
+            target = ui * cdf(min(ci, 6.0))
+            want.append(brentq(lambda p: cdf(p) - target, -6.0, min(ci, 6.0), xtol=1e-15, rtol=1e-15))
+        err = np.abs(np.asarray(p, float) - np.array(want))
+        assert err.max() < worst and np.quantile(err, 0.999) < most, (dt, err.max(), np.quantile(err, 0.999))
+
+
 @pytest.mark.parametrize("name", ["beckmann", "ggx"])
 def test_single_scattering_btdf_from_inside_matches_the_analytic_model(name):
     """The transmitted distribution: a beam enters an empty plate through a

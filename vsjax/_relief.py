@@ -29,6 +29,7 @@ construction (see `Tabulated`), and a face with it never shares a bounce with a
 face of another table (`_walk.step_general`).
 """
 
+import functools
 import math
 
 import equinox as eqx
@@ -39,10 +40,7 @@ from jax.scipy.special import erf, erfinv
 
 from ._fastmath import cos_2pi, sin_2pi
 
-# Newton-bisection iterations for the Beckmann visible-slope inversion: each halves
-# the bracket at worst, and Newton converges quadratically once inside it
-_BECKMANN_ITERATIONS = 12
-# slopes below this are "minus infinity" for the Beckmann bracket (erfc(6) = 2e-17)
+# slopes below this are "minus infinity" for the Beckmann inversion (erfc(6) = 2e-17)
 _SLOPE_FLOOR = -6.0
 _SQRT_PI = math.sqrt(math.pi)
 
@@ -99,30 +97,69 @@ class Beckmann(AbstractRelief):
 
         Along the view the density is (c - p) exp(-p^2) on p < c = cot(theta),
         with CDF proportional to C(p) = c (1 + erf p) / 2 + exp(-p^2) / (2 sqrt pi);
-        it is inverted by safeguarded Newton steps on [_SLOPE_FLOOR, c].  Across
-        the view the slope is Gaussian, independent: q = erfinv(2 u2 - 1).
+        C(p) = u1 C(c) is solved by `_BECKMANN_NEWTON` Newton steps from the
+        table `_beckmann_quantiles` (the bracketed Newton-bisection it replaces
+        took 12 iterations, 42 percent of a rough-faced walk).  Across the view
+        the slope is Gaussian, independent: q = erfinv(2 u2 - 1).
         """
         dt = nu.dtype
         sin = jnp.sqrt(jnp.maximum(1 - nu * nu, 0))
         c = jnp.minimum(nu / jnp.maximum(sin, 1e-12), 1e6)
+        clip = lambda u: jnp.clip(2 * u - 1, -1 + jnp.finfo(dt).eps, 1 - jnp.finfo(dt).eps)
 
         def cdf(p):
             return 0.5 * c * (1 + erf(p)) + jnp.exp(-p * p) / (2 * _SQRT_PI)
 
         target = u1 * cdf(c)
-        lo = jnp.full_like(nu, _SLOPE_FLOOR)
-        hi = jnp.minimum(c, 6.0)  # beyond 6 the density is negligible (exp(-36))
-        p = 0.5 * (lo + hi)
-        for _ in range(_BECKMANN_ITERATIONS):
-            f = cdf(p) - target
-            lo = jnp.where(f < 0, p, lo)
-            hi = jnp.where(f < 0, hi, p)
+        hi = jnp.minimum(c, -_SLOPE_FLOOR)
+        p = _beckmann_guess(c, erfinv(clip(u1)), dt)
+        for _ in range(_BECKMANN_NEWTON):
             slope = (c - p) * jnp.exp(-p * p) / _SQRT_PI
-            newton = p - f / jnp.where(slope > 0, slope, 1)
-            inside = (newton >= lo) & (newton <= hi) & (slope > 0)
-            p = jnp.where(inside, newton, 0.5 * (lo + hi))
-        q = erfinv(jnp.clip(2 * u2 - 1, -1 + jnp.finfo(dt).eps, 1 - jnp.finfo(dt).eps))
-        return p, q
+            p = jnp.clip(p - (cdf(p) - target) / jnp.where(slope > 0, slope, 1), _SLOPE_FLOOR, hi)
+        return p, erfinv(clip(u2))
+
+
+# The Beckmann inversion's start: p on a grid of x = atan(c) 2 / pi (c = 0 to
+# infinity) and z = erfinv(2 u - 1) (where p -> z as c -> infinity, and p is
+# nearly linear in z in both tails), bilinear in between.  Measured against a
+# float64 bisection to 1e-16 (4e5 random c log-uniform in [1e-3, 1e6], u in
+# [1e-6, 1 - 1e-6]): the table alone is within 1.2e-3, one Newton step within
+# 4e-6, two within 2e-10 in float64; in float32 two steps reach the rounding
+# floor of the CDF (99.9 percent within 1e-5, as 60 steps).
+_BECKMANN_NODES = (65, 97)  # x, z
+_BECKMANN_Z = 6.0  # z in [-6, 6]
+_BECKMANN_NEWTON = 2
+
+
+@functools.lru_cache(maxsize=None)
+def _beckmann_quantiles() -> np.ndarray:
+    """The slopes p at the table's nodes, by bisection in float64 (60 halvings
+    of [-6, min(c, 6)]: exact to 1e-17)."""
+    nx, nz = _BECKMANN_NODES
+    x, z = np.meshgrid(np.linspace(0, 1, nx), np.linspace(-_BECKMANN_Z, _BECKMANN_Z, nz), indexing="ij")
+    c = np.minimum(np.tan(0.5 * np.pi * np.minimum(x, 1 - 1e-12)), 1e6)
+    erf_ = np.vectorize(math.erf)
+    cdf = lambda p: 0.5 * c * (1 + erf_(p)) + np.exp(-p * p) / (2 * _SQRT_PI)
+    target = 0.5 * (1 + erf_(z)) * cdf(c)
+    lo, hi = np.full_like(c, _SLOPE_FLOOR), np.minimum(c, -_SLOPE_FLOOR)
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        below = cdf(mid) < target
+        lo, hi = np.where(below, mid, lo), np.where(below, hi, mid)
+    return 0.5 * (lo + hi)
+
+
+def _beckmann_guess(c, z, dt):
+    """`_beckmann_quantiles` interpolated at (c, z)."""
+    nx, nz = _BECKMANN_NODES
+    table = jnp.asarray(_beckmann_quantiles(), dt)
+    x = jnp.arctan(c) * ((nx - 1) * 2 / math.pi)
+    y = (jnp.clip(z, -_BECKMANN_Z, _BECKMANN_Z) + _BECKMANN_Z) * ((nz - 1) / (2 * _BECKMANN_Z))
+    i = jnp.clip(jnp.floor(x).astype(jnp.int32), 0, nx - 2)
+    j = jnp.clip(jnp.floor(y).astype(jnp.int32), 0, nz - 2)
+    fx, fy = x - i.astype(dt), y - j.astype(dt)
+    return ((table[i, j] * (1 - fy) + table[i, j + 1] * fy) * (1 - fx)
+            + (table[i + 1, j] * (1 - fy) + table[i + 1, j + 1] * fy) * fx)
 
 
 class GGX(AbstractRelief):
