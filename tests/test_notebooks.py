@@ -1,7 +1,6 @@
 """The research notebooks run from top to bottom (their cells assert their key
 numbers), and each .ipynb is built from its reviewed source in notebooks/src."""
 
-import os
 import pathlib
 import subprocess
 import sys
@@ -27,18 +26,17 @@ def test_every_source_has_its_notebook_up_to_date():
         assert built == stored, f"{src.name}: rebuild with python notebooks/src/build.py"
 
 
-# notebooks 2 and 3 (fits, posteriors: many walks, so with the tail phases)
-# take 64 s and 281 s side by side on 2 cores; the suite runs them when
-# VSJAX_SLOW=1 (the 15-minute CI budget).  Notebooks 1 and 4 always: 1, whose
-# walks each run a few times, takes 25 s without the tail phases (40 s with)
-SLOW = {"2_paper_procedure.ipynb", "3_uncertainty.ipynb"}
+# Every notebook runs in every suite run.  Notebook 2 (a fit, its programs
+# walked many times) keeps the walk's tail phases; the others compile many
+# programs and walk each a few times, and run without them (the suite's
+# default, tests/conftest.py).  Measured alone on 2 cores, 2026-12-20:
+# notebook 2 28 s (45 s without the phases), notebook 3 130 s (222 s with
+# them), notebook 1 25 s.
+MANY_WALKS = {"2_paper_procedure.ipynb"}
 
 
-@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.many_walks) if n in SLOW else n for n in NOTEBOOKS])
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.many_walks) if n in MANY_WALKS else n for n in NOTEBOOKS])
 def test_notebook_runs(name):
-    if name in SLOW and os.environ.get("VSJAX_SLOW") != "1":
-        pytest.skip("1-5 minutes: run with VSJAX_SLOW=1")
-
     # in a process of its own: the kernel client (zmq, tornado, threads) and the
     # notebook's compiled programs stay out of the test worker
     run = ("import sys, nbformat; from nbclient import NotebookClient; nb = nbformat.read(sys.argv[1], as_version=4); "
