@@ -95,28 +95,57 @@ starts = {w: dict(mu=0.1, kappa=0.01, g=0.7, gamma=2.0) for w in (520.0, 600.0)}
 quick = FitSettings(photons=300, photons_start=300, steps=300, restarts=0)
 fits = [fit_dataset(ds, gamma=2.0, settings=quick, central_starts=1, parallel=p) for p in (1, 2)]
 out = {"fit_equal": [bool(np.array_equal(fits[0][k].values, fits[1][k].values)) for k in ("mu", "kappa", "g", "phi", "evaluations")]}
-docs = [sample_dataset(ds, starts, tiny, out=f"{sys.argv[1]}/p{p}", gamma=2.0, check_modes=False, parallel=p) for p in (1, 2)]
-keys = ("mu", "kappa", "g", "mean_cosine")
-out["equal"] = [[e1[k] == e2[k] for k in keys] + [e1["steps"] == e2["steps"]] for e1, e2 in zip(*(d["wavelengths"] for d in docs))]
-try:
-    sample_dataset(ds, starts, tiny, out=f"{sys.argv[1]}/p3", parallel=3)
-except ValueError as err:
-    out["three"] = str(err)
+if sys.argv[2] == "all":
+    docs = [sample_dataset(ds, starts, tiny, out=f"{sys.argv[1]}/p{p}", gamma=2.0, check_modes=False, parallel=p) for p in (1, 2)]
+    keys = ("mu", "kappa", "g", "mean_cosine")
+    out["equal"] = [[e1[k] == e2[k] for k in keys] + [e1["steps"] == e2["steps"]] for e1, e2 in zip(*(d["wavelengths"] for d in docs))]
+    try:
+        sample_dataset(ds, starts, tiny, out=f"{sys.argv[1]}/p3", parallel=3)
+    except ValueError as err:
+        out["three"] = str(err)
 print(json.dumps(out))
 """
 
 
-@pytest.mark.skipif(os.environ.get("VSJAX_SLOW") != "1", reason="about 90 s: run with VSJAX_SLOW=1 (the CI budget)")
-def test_wavelengths_on_two_devices_give_the_results_of_one_at_a_time(tmp_path):
-    """`parallel=2`: the sweep's two sides fitted at once, and two wavelengths
-    sampled at once, each on a device of its own: the fitted parameters, Phi
-    and evaluations, and every posterior summary (medians, intervals,
-    diagnostics, steps) are those of one wavelength at a time; a third
-    wavelength slot is refused."""
+def _parallel(tmp_path, what):
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2", "JAX_PLATFORMS": "cpu"}
-    done = subprocess.run([sys.executable, "-c", _PARALLEL, str(tmp_path)], capture_output=True, text=True, env=env, timeout=600)
+    done = subprocess.run([sys.executable, "-c", _PARALLEL, str(tmp_path), what], capture_output=True, text=True, env=env, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
-    out = json.loads(done.stdout.strip().splitlines()[-1])
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def test_the_sweeps_two_sides_at_once_give_the_results_of_one_after_the_other(tmp_path):
+    """`parallel=2` (the default of `vsjax demo` on 2 or more cores): the
+    sweep's two sides fitted at once, each on a device of its own, give the
+    fitted parameters, Phi and evaluations of one wavelength at a time."""
+    assert _parallel(tmp_path, "fit")["fit_equal"] == [True] * 5
+
+
+@pytest.mark.skipif(os.environ.get("VSJAX_SLOW") != "1", reason="about 70 s: run with VSJAX_SLOW=1 (the CI budget)")
+def test_wavelengths_on_two_devices_give_the_results_of_one_at_a_time(tmp_path):
+    """`parallel=2`: two wavelengths sampled at once, each on a device of its
+    own: every posterior summary (medians, intervals, diagnostics, steps) is
+    that of one wavelength at a time; a third wavelength slot is refused."""
+    out = _parallel(tmp_path, "all")
     assert out["fit_equal"] == [True] * 5
     assert out["equal"] == [[True] * 5] * 2
     assert "parallel = 3 must be an integer within [1, 2]" in out["three"]
+
+
+def test_the_demo_takes_two_cpu_devices_for_the_sides_where_the_cpu_has_two_cores():
+    """`vsjax demo`'s default --parallel, decided before JAX starts: 2 on a CPU
+    of 2 or more cores (two CPU devices made), 1 in a cluster or where JAX has
+    already started with one device."""
+    import jax
+
+    from vsjax.cli import _sides_at_once
+
+    run = "import jax; from vsjax.cli import _sides_at_once; print(_sides_at_once(False), len(jax.devices()))"
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    done = subprocess.run([sys.executable, "-c", run], capture_output=True, text=True, env={**env, "JAX_PLATFORMS": "cpu"})
+    assert done.returncode == 0, done.stderr[-2000:]
+    want = "2 2" if (os.cpu_count() or 1) >= 2 else "1 1"
+    assert done.stdout.split() == want.split()
+    assert _sides_at_once(clustered=True) == 1
+    here = 2 if (os.cpu_count() or 1) >= 2 and jax.default_backend() == "cpu" and len(jax.devices()) >= 2 else 1
+    assert _sides_at_once(False) == here  # this process's backend has started: its devices stay
