@@ -258,9 +258,12 @@ SAMPLE_PRESETS = {
     # fewer photons: at 1e3 (3 percent MC error) the emulator's error, a field
     # correlated across parameters, tilted the posterior and the 90 percent
     # intervals held the truth in only 70-83 percent of 30 virtual samples
-    # (`benchmarks/calibration.py`)
+    # (`benchmarks/calibration.py`).  At most 30000 steps: on the paper's thick
+    # plates the chain's autocorrelation time is ~300 steps (the mu-g valley),
+    # and 20000 stopped the bundled PMMA's chain at 15000 kept steps, 48.5 of the
+    # 50 times asked (the demo of 2026-12-20; benchmarks/plates.py: 47)
     "quick": SampleSettings(photons=4000, steps=3000, points=48, degree=3, kappa_nodes=5, kappa_degree=4, validation=12,
-                            walkers=24, chunk=1000, max_steps=20_000, target_ess=300),
+                            walkers=24, chunk=1000, max_steps=30_000, target_ess=300),
     "standard": SampleSettings(),
 }
 
@@ -947,8 +950,12 @@ def multimodality(emulator: Emulator, like: Likelihood, prior: Prior, main: Post
     rng = np.random.default_rng([settings.seed, 13])
     p0 = lo[free] + rng.uniform(size=(W, D)) * (hi - lo)[free]
     sampler = emcee.EnsembleSampler(W, D, _lp_function(emulator, like, prior), vectorize=True)
-    sampler.run_mcmc(emcee.State(p0, random_state=np.random.RandomState(settings.seed + 1).get_state()), main.steps // settings.thin,
-                     thin_by=settings.thin, progress=False)
+    # walkers that start outside the emulator's box have log posterior -inf; a
+    # proposal that is -inf too gives emcee -inf - (-inf) = NaN, rejected as it
+    # should be: not worth numpy's warning on the user's screen
+    with np.errstate(invalid="ignore"):
+        sampler.run_mcmc(emcee.State(p0, random_state=np.random.RandomState(settings.seed + 1).get_state()), main.steps // settings.thin,
+                         thin_by=settings.thin, progress=False)
     chain, lp = sampler.get_chain(), sampler.get_log_prob()
     best = max(float(np.max(main.idata.sample_stats["lp"].values)), float(np.max(lp)))
     end = lp[-max(1, lp.shape[0] // 4):]

@@ -427,12 +427,13 @@ DEMO_SAMPLED = "560"
 DEMO_MIB = 100
 # seconds per fitted wavelength, for the Gamma search (besides the central
 # wavelength's own fit), per sampled wavelength: the time-left estimate.
-# Measured on the bundled PMMA (rough faces, 2 cores, README, 2026-12-15):
-# quick 316 s for the search with the 560 nm fit, 25-45 s per other wavelength,
-# 141 s for the posterior (165 s on 2026-12-18, with two moves of the prior's
-# bounds); standard 914 s, 208-352 s, 369 s for the posterior, and an
-# estimated 50 s for two moves (not measured)
-DEMO_COSTS = {"quick": (36.0, 280.0, 165.0), "standard": (290.0, 620.0, 420.0)}
+# Measured on the bundled PMMA (rough faces, 2 cores, README): quick
+# (2026-12-20) 144 s for the search with the 560 nm fit, 90 s for the four
+# other wavelengths (two sides at once), 138 s for the posterior with two moves
+# of the prior's bounds; standard (2026-12-15, before the faster Beckmann
+# sampling) 914 s, 208-352 s, 369 s for the posterior, and an estimated 50 s
+# for two moves (not measured)
+DEMO_COSTS = {"quick": (20.0, 125.0, 150.0), "standard": (290.0, 620.0, 420.0)}
 
 
 class _Stages:
@@ -837,7 +838,7 @@ def _add_fit_options(p, preset_default: str, wavelengths=None, gamma_grid="1.5,2
     p.add_argument("--devices", type=int, help=_DEVICES_HELP)
     p.add_argument("--parallel", type=int, default=parallel,
                    help="wavelengths at once, each on a JAX device of its own (the fit: the two sides of the sweep, 1 or 2)"
-                        + ("" if parallel else "; default: 2 on a CPU of 2 or more cores (`SIDES_AT_ONCE`), else 1"))
+                        + ("" if parallel else "; default: 2 on a CPU of 2 or more cores without --devices, else 1"))
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
 
 
@@ -978,8 +979,9 @@ def main(argv=None) -> int:
             joined = join_from_environment()  # several processes as one set of devices (vsjax.cluster)
         except ValueError as err:
             raise UsageError(str(err)) from None
-        if getattr(args, "parallel", 1) is None:
-            args.parallel = _sides_at_once(clustered=bool(os.environ.get("VSJAX_COORDINATOR", "").strip()) or joined > 0)
+        if getattr(args, "parallel", 1) is None:  # the demo's default; a walk's photons on devices exclude it
+            shared = (getattr(args, "devices", None) or 1) > 1
+            args.parallel = 1 if shared else _sides_at_once(clustered=bool(os.environ.get("VSJAX_COORDINATOR", "").strip()) or joined > 0)
         enable_compile_cache()
         return args.func(args)
     except UsageError as err:
