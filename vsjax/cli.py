@@ -950,16 +950,16 @@ def build_parser() -> argparse.ArgumentParser:
 # its own, where the CPU has at least this many cores (the results are those of
 # one side after the other).  Measured (5 wavelengths of the bundled PMMA,
 # Gamma fixed, quick preset, 2 cores, 2026-12-20): 113 s against 145 s.
-SIDES_AT_ONCE = 2
+SIDES_MIN_CORES = 2
 
 
 def _sides_at_once(clustered: bool) -> int:
-    """The demo's --parallel: 2 where JAX runs on a CPU of `SIDES_AT_ONCE` or
-    more cores, else 1.  Makes two CPU devices if JAX has not started its
+    """The demo's --parallel: 2 where JAX runs on a CPU of `SIDES_MIN_CORES`
+    or more cores, else 1.  Makes two CPU devices if JAX has not started its
     backend and the user has not chosen a device count."""
     import jax
 
-    if clustered or (os.cpu_count() or 1) < SIDES_AT_ONCE:
+    if clustered or (os.cpu_count() or 1) < SIDES_MIN_CORES:
         return 1
     if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", "") and jax.config.values.get("jax_num_cpu_devices", -1) < 0:
         try:
@@ -976,12 +976,12 @@ def main(argv=None) -> int:
         from .cluster import join_from_environment
 
         try:
-            joined = join_from_environment()  # several processes as one set of devices (vsjax.cluster)
+            join_from_environment()  # several processes as one set of devices (vsjax.cluster)
         except ValueError as err:
             raise UsageError(str(err)) from None
         if getattr(args, "parallel", 1) is None:  # the demo's default; a walk's photons on devices exclude it
             shared = (getattr(args, "devices", None) or 1) > 1
-            args.parallel = 1 if shared else _sides_at_once(clustered=bool(os.environ.get("VSJAX_COORDINATOR", "").strip()) or joined > 0)
+            args.parallel = 1 if shared else _sides_at_once(clustered=bool(os.environ.get("VSJAX_COORDINATOR", "").strip()))
         enable_compile_cache()
         return args.func(args)
     except UsageError as err:
