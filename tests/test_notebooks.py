@@ -1,6 +1,7 @@
 """The research notebooks run from top to bottom (their cells assert their key
 numbers), and each .ipynb is built from its reviewed source in notebooks/src."""
 
+import os
 import pathlib
 import subprocess
 import sys
@@ -26,17 +27,22 @@ def test_every_source_has_its_notebook_up_to_date():
         assert built == stored, f"{src.name}: rebuild with python notebooks/src/build.py"
 
 
-# Every notebook runs in every suite run.  Notebook 2 (a fit, its programs
-# walked many times) keeps the walk's tail phases; the others compile many
-# programs and walk each a few times, and run without them (the suite's
-# default, tests/conftest.py).  Measured alone on 2 cores, 2026-12-20:
-# notebook 2 28 s (45 s without the phases), notebook 3 130 s (222 s with
-# them), notebook 1 25 s.
+# Notebook 2 (a fit, its programs walked many times) keeps the walk's tail
+# phases; the others compile many programs and walk each a few times, and run
+# without them (the suite's default, tests/conftest.py).  Measured alone on 2
+# cores, 2026-12-20: notebook 1 25 s, notebook 2 28 s (45 s without the
+# phases), notebook 3 130 s (222 s with them).  Notebook 3 took 183 s of one
+# worker inside the suite, which brought a clean clone's .ci/run to 854 s of
+# the 900 s budget: it runs with VSJAX_SLOW=1.
 MANY_WALKS = {"2_paper_procedure.ipynb"}
+SLOW = {"3_uncertainty.ipynb"}
 
 
 @pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.many_walks) if n in MANY_WALKS else n for n in NOTEBOOKS])
 def test_notebook_runs(name):
+    if name in SLOW and os.environ.get("VSJAX_SLOW") != "1":
+        pytest.skip("about 2-3 minutes: run with VSJAX_SLOW=1 (the CI budget)")
+
     # in a process of its own: the kernel client (zmq, tornado, threads) and the
     # notebook's compiled programs stay out of the test worker
     run = ("import sys, nbformat; from nbclient import NotebookClient; nb = nbformat.read(sys.argv[1], as_version=4); "
