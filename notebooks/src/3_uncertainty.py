@@ -4,7 +4,7 @@
 # A virtual sample (known truth) of two thin plates, measured with the
 # paper's 7 percent accuracy and scale factors up to 3 percent: the point fit,
 # then the posterior over (mu, kappa, g) with emcee on an emulator of the walks.
-# Small settings keep the notebook quick (CI runs it); `SampleSettings()` and
+# Small settings keep the notebook quick (the suite runs it with VSJAX_SLOW=1); `SampleSettings()` and
 # the `standard` preset are what `vsjax sample` uses by default.
 
 # %%
