@@ -21,7 +21,7 @@ import pytest
 import xarray as xr
 
 import vsjax
-from vsjax._fit import FitSettings, fit_chi2, fit_wavelength, nelder_mead
+from vsjax._fit import FitSettings, evaluate, fit_chi2, fit_wavelength, nelder_mead
 from vsjax._objective import (
     SHAPE_PHOTONS, SHAPE_STREAM, build_scene, goniometer_for, model_values, normal_btdf_rings, phi_at_kappa, profile_kappa,
     scene_tally, shape_residuals, shape_rings,
@@ -263,6 +263,32 @@ def test_gamma_grid_extends_where_chi2_still_falls_at_its_end(monkeypatch):
     # Gamma 1 it is at most Gamma / (2 - Gamma): 1/3 at 0.5; 0.8 needs g 0.98 at 1)
     gs = _fake_search(monkeypatch, lambda g: 40 * (g - 0.1) ** 2 + 30, mean_cosine=0.8)
     assert min(gs.grid) == 1.0 and not gs.determined and "no GHG function there has the mean cosine 0.800" in gs.note, gs
+
+
+def test_anchored_fit_holds_the_neighbours_g_and_follows_mu(sphere_data):
+    """A sweep's warm start: from the optimum of 540 nm (here its truth), the
+    anchored fit at 580 nm (mu 7.4 percent larger) keeps g and lands on the
+    truth's mu within 4 MC standard deviations of mu at fixed g (from central
+    differences of the walks, model and data noise together); the plain warm
+    fit from the same start moves g."""
+    settings = SMALL
+    scene = build_scene(sphere_data, 580.0, photons=settings.photons, steps=400, gamma_fixed_hg=True)
+    start = dict(mu=TRUTH["mu"] * 540.0 / 560.0, kappa=TRUTH["kappa"], g=TRUTH["g"])
+    fit = fit_wavelength(scene, 1.5, start, settings, anchored=True)
+    plain = fit_wavelength(scene, 1.5, start, settings, warm=True)
+    assert fit.g == pytest.approx(TRUTH["g"], abs=1e-12) and fit.status == "converged", fit.stages
+    assert abs(plain.g - TRUTH["g"]) > 1e-4, plain.stages
+    mu_580 = TRUTH["mu"] * 580.0 / 560.0
+    # sigma of log mu at fixed g, kappa free: the Fisher matrix of (log mu, log kappa)
+    h = 0.1
+    log_m = lambda mu, kappa: np.log(np.concatenate(evaluate(scene, mu, kappa, TRUTH["g"], 1.5, settings.photons)[1:3]))
+    _, R, T, Rs, Ts, _, _ = evaluate(scene, mu_580, TRUTH["kappa"], TRUTH["g"], 1.5, settings.photons)
+    J = np.stack([(log_m(mu_580 * math.exp(h), TRUTH["kappa"]) - log_m(mu_580 * math.exp(-h), TRUTH["kappa"])) / (2 * h),
+                  (log_m(mu_580, TRUTH["kappa"] * math.exp(h)) - log_m(mu_580, TRUTH["kappa"] * math.exp(-h))) / (2 * h)], axis=1)
+    eps = np.concatenate([Rs / R, Ts / T]) * math.sqrt(1 + settings.photons / DATA_PHOTONS)
+    sigma = math.sqrt(np.linalg.inv(J.T @ (J / eps[:, None] ** 2))[0, 0])
+    assert abs(math.log(fit.mu / mu_580)) < 4 * sigma, (fit.mu, mu_580, sigma)
+    assert abs(math.log(fit.mu / start["mu"])) > 4 * sigma  # the start was not within reach already
 
 
 @pytest.mark.skipif(os.environ.get("VSJAX_SLOW") != "1", reason="31 s: run with VSJAX_SLOW=1 (the CI budget; the README "

@@ -254,9 +254,9 @@ POINTS_PER_CALL = 3
 def _points(scene, gamma, thetas, keys, counts, shape, kappas, profile):
     """At each point theta = (log mu, atanh g), with its own key and photon
     count: the walks' tally, kappa (profiled from them where `profile`, else
-    the given one), the joint residuals and their chi^2 (`joint_terms`; the
-    shape's walks only where `shape`, else they follow no photons and its terms
-    are NaN).  Every walk of a fit goes through this one program: a second
+    the given one), the joint residuals and their standard deviations
+    (`joint_terms`; the shape's walks only where `shape`, else they follow no
+    photons and its terms are NaN).  Every walk of a fit goes through this one program: a second
     program with its own copy of the walk cost 7-15 s more of compiling on
     rough faces."""
 
@@ -267,8 +267,8 @@ def _points(scene, gamma, thetas, keys, counts, shape, kappas, profile):
         tally = scene_tally(s, mu, g, gamma, count)
         profiled, _ = profile_kappa(s, tally)
         kappa = jnp.where(prof, profiled, kappa.astype(profiled.dtype))
-        r, chi2 = joint_terms(s, tally, mu, kappa, g, gamma, jnp.where(with_shape, count, 0))
-        return tally, kappa, r, chi2
+        r, sigma = joint_terms(s, tally, mu, kappa, g, gamma, jnp.where(with_shape, count, 0))
+        return tally, kappa, r, sigma
 
     return jax.lax.map(one, (thetas, keys, counts, shape, kappas, profile))
 
@@ -277,8 +277,8 @@ def walks_at(scene: Scene, gamma, thetas, photons, keys=None, kappa=None, shape:
     """`_points` at any number of points, in calls of `POINTS_PER_CALL` (the
     last padded with walks of no photons, which cost nothing).  `photons` and
     `kappa` per point or one for all; `keys` per point (default the scene's);
-    `kappa=None` profiles it.  Returns (tallies, kappas, residuals, chi2), the
-    leading axis the points'."""
+    `kappa=None` profiles it.  Returns (tallies, kappas, residuals, their
+    standard deviations), the leading axis the points'."""
     thetas = np.atleast_2d(np.asarray(thetas, float))
     m = len(thetas)
     keys = [scene.key] * m if keys is None else list(keys)
@@ -319,15 +319,17 @@ def fit_chi2(scene: Scene, fit: "PointFit", photons: int, streams=(None,)) -> tu
     and the number of residuals."""
     keys = [scene.key if s is None else jax.random.fold_in(scene.key, s) for s in streams]
     theta = _to_theta(fit.mu, fit.kappa, fit.g, "profile")
-    *_, chi2 = walks_at(scene, fit.gamma, [theta] * len(keys), photons, keys=keys, kappa=fit.kappa)
+    *_, r, sigma = walks_at(scene, fit.gamma, [theta] * len(keys), photons, keys=keys, kappa=fit.kappa)
+    chi2 = np.sum((np.asarray(r, float) / np.asarray(sigma, float)) ** 2, axis=1)
     return [float(c) for c in chi2], 2 * len(scene.labels) + (0 if scene.shape is None else int(scene.shape.f_E.size))
 
 
 def _profiled_points(scene, gamma, photons, thetas):
-    """Residual vectors and Phi at several (log mu, atanh g), kappa profiled."""
-    _, _, r, _ = walks_at(scene, gamma, thetas, photons)
+    """Residual vectors, Phi and the residuals' standard deviations at several
+    (log mu, atanh g), kappa profiled."""
+    _, _, r, sigma = walks_at(scene, gamma, thetas, photons)
     r = np.asarray(r, float)
-    return r, np.sum(r * r, axis=1)
+    return r, np.sum(r * r, axis=1), np.asarray(sigma, float)
 
 
 # central-difference step of the Jacobian in log mu and atanh g: the weakest
@@ -378,7 +380,7 @@ def _linearized(scene, gamma, photons, theta, kappa=None):
     return float(kappas[0]), tuple(np.asarray(x, float) for x in centre), (np.asarray(Ja, float), np.asarray(Jb, float))
 
 
-def _gauss_newton(scene, gamma, photons, theta, settings, max_iterations=10):
+def _gauss_newton(scene, gamma, photons, theta, settings, max_iterations=10, hold_g=False):
     """Gauss-Newton on the residual vector over (log mu, atanh g), kappa
     profiled, with a secant Jacobian from forward differences of `FD_STEP`
     recomputed at every iterate.
@@ -390,11 +392,12 @@ def _gauss_newton(scene, gamma, photons, theta, settings, max_iterations=10):
     that jitter, so Gauss-Newton converges to the minimum of the smoothed
     surface where a simplex stalls in a jitter pit; steps are not required to
     lower Phi (a comparison of nearby points is jitter-dominated) but are
-    limited to `_MAX_STEP`.  Returns (theta, Phi, evaluations, converged)."""
+    limited to `_MAX_STEP`.  `hold_g`: the steps move mu alone (an anchored
+    fit, `fit_wavelength`).  Returns (theta, Phi, evaluations, converged)."""
     evaluations, best, stale = 0, (math.inf, theta), 0
     for _ in range(max_iterations):
         pts = np.stack([theta, theta + FD_STEP * np.eye(2)[0], theta + FD_STEP * np.eye(2)[1]])
-        r, f = _profiled_points(scene, gamma, photons, pts)
+        r, f, _ = _profiled_points(scene, gamma, photons, pts)
         f0 = float(f[0])
         evaluations += 3
         # at the noise floor the iterates wander in the jitter: keep the best
@@ -408,7 +411,10 @@ def _gauss_newton(scene, gamma, photons, theta, settings, max_iterations=10):
             if stale >= 2:
                 return best[1], best[0], evaluations, True
         J = (r[1:] - r[0]).T / FD_STEP  # (2C, 2)
-        step, *_ = np.linalg.lstsq(J, -r[0], rcond=None)
+        if hold_g:
+            step = np.array([-(J[:, 0] @ r[0]) / max(float(J[:, 0] @ J[:, 0]), 1e-300), 0.0])
+        else:
+            step = np.linalg.lstsq(J, -r[0], rcond=None)[0]
         step = step * min(1.0, _MAX_STEP / max(np.max(np.abs(step)), 1e-300))
         if np.max(np.abs(step)) < settings.rtol:
             return best[1], best[0], evaluations, True
@@ -418,12 +424,18 @@ def _gauss_newton(scene, gamma, photons, theta, settings, max_iterations=10):
 
 _MAX_STEP = 0.3  # a trust region: at most a factor e^0.3 in mu per iteration
 
+# a move along the valley of an anchored fit (`fit_wavelength`) must lower
+# Phi by more than this many standard deviations of its MC jitter and chi^2 by
+# more than its square
+SIGNIFICANCE = 2.0
+
+
 # offsets along the valley (`_along_valley`) in (log mu, atanh g); +-0.75 spans
 # a factor 2 in mu either way
 _VALLEY_OFFSETS = np.array([[-0.75, -0.5, -0.25], [0.25, 0.5, 0.75]])
 
 
-def _along_valley(scene, gamma, photons, theta, f0, J, Rs, Ts, kappa):
+def _along_valley(scene, gamma, photons, theta, f0, J, Rs, Ts, kappa, anchored=False):
     """A move along the direction the data pin least, or None.
 
     NOTE: along that direction a secant step of FD_STEP moves the residuals by
@@ -433,7 +445,10 @@ def _along_valley(scene, gamma, photons, theta, f0, J, Rs, Ts, kappa):
     3.2e-4 against 1.8e-4 at the truth).  Phi at six points along the weakest
     direction of the final Jacobian, with f0 at theta, gives a least-squares
     parabola over the jitter; its vertex is taken only if Phi there, evaluated,
-    is below f0.  Returns (theta or None, evaluations)."""
+    is below f0, and for an `anchored` fit only if the drop is significant:
+    more than SIGNIFICANCE sqrt(2) times the parabola's residual scatter (the
+    jitter of Phi, so not MC noise) and more than SIGNIFICANCE^2 in chi^2
+    (so not the data's noise).  Returns (theta or None, evaluations)."""
     mu, g = math.exp(theta[0]), math.tanh(theta[1])
     v = np.asarray(_uncertainty(scene, J, Rs, Ts, mu, kappa, g, gamma)["weakest"])
     d = np.array([v[0], v[2]])  # kappa follows by the profile
@@ -443,14 +458,21 @@ def _along_valley(scene, gamma, photons, theta, f0, J, Rs, Ts, kappa):
     lo, hi = _VALLEY_OFFSETS
     f_lo_hi = _profiled_points(scene, gamma, photons, theta + np.concatenate([lo, hi])[:, None] * d)[1]
     t = np.concatenate([lo, [0.0], hi])
-    a, b, _ = np.polyfit(t, np.concatenate([f_lo_hi[:3], [f0], f_lo_hi[3:]]), 2)
+    f_t = np.concatenate([f_lo_hi[:3], [f0], f_lo_hi[3:]])
+    (a, b, c), rss, *_ = np.polyfit(t, f_t, 2, full=True)
     if not a > 0:
         return None, 6
     tv = float(np.clip(-b / (2 * a), t[0], t[-1]))
     pts = theta + np.array([tv - 0.05, tv, tv + 0.05])[:, None] * d
-    fv = _profiled_points(scene, gamma, photons, pts)[1]
+    r, fv, sigma = _profiled_points(scene, gamma, photons, pts)
     i = int(np.argmin(fv))
-    return (pts[i] if fv[i] < f0 else None), 9
+    drop = f0 - fv[i]
+    if anchored:
+        jitter = math.sqrt(float(rss[0]) / (len(t) - 3)) if len(rss) else 0.0
+        per_chi2 = fv[i] / np.sum((r[i] / sigma[i]) ** 2)  # Phi per unit of chi^2 there
+        if not (drop > SIGNIFICANCE * math.sqrt(2) * jitter and drop > SIGNIFICANCE**2 * per_chi2):
+            return None, 9
+    return (pts[i] if drop > 0 else None), 9
 
 
 def sized(scene: Scene, photons: int) -> Scene:
@@ -465,13 +487,27 @@ def sized(scene: Scene, photons: int) -> Scene:
 
 def fit_wavelength(
     scene: Scene, gamma: float, start: dict | None = None, settings: FitSettings = FitSettings(), warm: bool = False,
+    anchored: bool = False,
 ) -> PointFit:
     """Fit (mu, kappa, g) at fixed `gamma` (see the module docstring).
 
     **Arguments:** a `Scene` (`_objective.build_scene`), Gamma, a start
     {mu, kappa, g} (default `DEFAULT_START`), the settings; `warm`: the start is
     close (a neighbouring wavelength's or Gamma's optimum), so Gauss-Newton
-    skips its wide first stage.
+    skips its wide first stage; `anchored` (Gauss-Newton only, implies
+    `warm`): the start is a neighbouring wavelength's optimum, whose g is held
+    while mu moves (kappa profiled), and g moves along the valley only where
+    this wavelength's data say so significantly (`_along_valley`).
+
+    NOTE: why anchored.  On thick plates the data pin the transport mean free
+    path and mu_a, not mu and g apart; along that mu-g valley the plain
+    Gauss-Newton step is noise over a small singular value of the secant
+    Jacobian, whose weak direction lines up with the residuals' MC noise, and
+    from one wavelength to the next the fits wandered (measured: the bundled
+    PMMA, Gamma fixed, quick preset, 460-660 nm: mu +47, +32, +13, -15, -12
+    percent off, kappa with it).  Holding g is the physics of the sweep: a
+    scatterer's anisotropy changes slowly with the wavelength, its
+    scattering coefficient fast (Mie particles larger than the wavelength).
     """
     check_range("gamma", gamma, 0, low_open=True)
     t0 = time.perf_counter()
@@ -486,8 +522,8 @@ def fit_wavelength(
     theta = _to_theta(start["mu"], start["kappa"], start["g"], m)
     stages, evaluations = [], 0
     if m == "gauss-newton":
-        for photons in (settings.photons,) if warm else (settings.photons_start, settings.photons):
-            theta, f, ev, ok = _gauss_newton(scene, gamma, photons, theta, settings)
+        for photons in (settings.photons,) if warm or anchored else (settings.photons_start, settings.photons):
+            theta, f, ev, ok = _gauss_newton(scene, gamma, photons, theta, settings, hold_g=anchored)
             evaluations += ev
             stages.append(dict(photons=photons, phi=f, evaluations=ev, ok=ok))
         status = "converged" if ok else "max_iterations"
@@ -500,7 +536,7 @@ def fit_wavelength(
     kappa, (R, T, Rs, Ts), J = _linearized(scene, gamma, settings.photons, theta2, kappa)
     evaluations += 5
     if m == "gauss-newton":
-        moved, ev = _along_valley(scene, gamma, settings.photons, theta2, f, J, Rs, Ts, kappa)
+        moved, ev = _along_valley(scene, gamma, settings.photons, theta2, f, J, Rs, Ts, kappa, anchored=anchored)
         evaluations += ev
         stages.append(dict(photons=settings.photons, step="valley", evaluations=ev, moved=moved is not None))
         if moved is not None:

@@ -211,20 +211,20 @@ def residuals(scene: Scene, R_T, T_T) -> Array:
 
 
 def joint_terms(scene: Scene, tally: WalkTally, mu, kappa, g, gamma, photons) -> tuple[Array, Array]:
-    """(joint residuals, their chi^2).  The residuals: the integrals'
-    (`residuals`), then the shape's where the scene has one
-    (`shape_residuals`, from `photons` x SHAPE_PHOTONS walks).  chi^2: each over
-    its declared relative uncertainty and the model's relative MC error in
-    quadrature."""
+    """(joint residuals, their standard deviations).  The residuals: the
+    integrals' (`residuals`), then the shape's where the scene has one
+    (`shape_residuals`, from `photons` x SHAPE_PHOTONS walks).  Each standard
+    deviation: its declared relative uncertainty and the model's relative MC
+    error in quadrature, so chi^2 = sum((r / sigma)^2)."""
     R, T, Rs, Ts = model_values(scene, tally, kappa)
     r = residuals(scene, R, T)
     mc = jnp.concatenate([Rs / R, Ts / T]).astype(r.dtype)
-    chi2 = jnp.sum(r * r / (scene.rel_uncertainty**2 + mc**2))
+    sigma = jnp.sqrt(scene.rel_uncertainty**2 + mc**2)
     if scene.shape is None:
-        return r, chi2
+        return r, sigma
     f, err = shape_rings(scene, mu, g, gamma, kappa, photons)
     rs = shape_residuals(scene.shape, f)
-    return jnp.concatenate([r, rs.astype(r.dtype)]), chi2 + jnp.sum(rs * rs / (scene.shape.rel**2 + (err / f) ** 2))
+    return jnp.concatenate([r, rs.astype(r.dtype)]), jnp.concatenate([sigma, jnp.sqrt(scene.shape.rel**2 + (err / f) ** 2).astype(r.dtype)])
 
 
 def phi(scene: Scene, R_T, T_T) -> Array:
