@@ -10,7 +10,9 @@
    the linearized MC standard deviations.
 2. The bundled virtual PMMA at 560 nm (three thick plates x 10-45 deg, rough
    faces as generated, Gamma fixed at 2.4), the default method at the quick and
-   standard presets.
+   standard presets; then 570 nm warm-started from that fit as the sweep does
+   (anchored: g held unless the data say otherwise) and, for comparison, as a
+   plain warm start.
 
 Wall times include compilation (a few seconds per method).  Prints a table and
 writes benchmarks/results/fit.json.
@@ -58,20 +60,29 @@ def thin_plates():
 def bundled(presets=("quick", "standard")):
     ds = vsjax.read_dataset(default_dataset_path())
     face = vsjax.Rough(vsjax.Beckmann(RELIEF_ALPHA))
-    truth = {k: float(ds[f"true_{k}"].sel(wavelength_nm=560.0)) for k in ("mu", "kappa", "g")}
     rows = []
-    for name in presets:
+
+    def run(name, wl, start=None, **kw):
         s = FIT_PRESETS[name]
-        scene = build_scene(ds, 560.0, photons=s.photons, steps=s.steps, front=face, back=face, precision=s.precision)
+        truth = {k: float(ds[f"true_{k}"].sel(wavelength_nm=wl)) for k in ("mu", "kappa", "g")}
+        scene = build_scene(ds, wl, photons=s.photons, steps=s.steps, front=face, back=face, precision=s.precision)
         t0 = time.perf_counter()
-        fit = fit_wavelength(scene, 2.4, None, s)
+        fit = fit_wavelength(scene, 2.4, start, s, **kw)
+        how = "" if start is None else ", from the 560 nm fit, " + ("anchored" if kw.get("anchored") else "plain warm start")
         rows.append(dict(
-            case=f"bundled PMMA 560 nm, {name}", method=s.method, wall_s=time.perf_counter() - t0,
+            case=f"bundled PMMA {wl:g} nm, {name}{how}", method=s.method, wall_s=time.perf_counter() - t0,
             evaluations=fit.evaluations, **{f"{k}_error": getattr(fit, k) / truth[k] - 1 for k in truth},
             **{f"{k}_sigma_mc": fit.uncertainty[f"{k}_mc"] / truth[k] for k in truth},
             **{f"{k}_sigma": fit.uncertainty[k] / truth[k] for k in truth}, phi=fit.phi, status=fit.status,
         ))
         print_row(rows[-1])
+        return fit
+
+    for name in presets:
+        fit = run(name, 560.0)
+        start = dict(mu=fit.mu, kappa=fit.kappa, g=fit.g)
+        run(name, 570.0, start, anchored=True)
+        run(name, 570.0, start, warm=True)
     return rows
 
 

@@ -21,7 +21,7 @@ import pytest
 import xarray as xr
 
 import vsjax
-from vsjax._fit import FitSettings, evaluate, fit_chi2, fit_wavelength, nelder_mead
+from vsjax._fit import SIGNIFICANCE, FitSettings, _significantly_better, evaluate, fit_chi2, fit_wavelength, nelder_mead
 from vsjax._objective import (
     SHAPE_PHOTONS, SHAPE_STREAM, build_scene, goniometer_for, model_values, normal_btdf_rings, phi_at_kappa, profile_kappa,
     scene_tally, shape_residuals, shape_rings,
@@ -65,6 +65,38 @@ def test_nelder_mead_finds_the_rosenbrock_minimum():
     theta, f, _, ok = nelder_mead(_rosenbrock, None, np.array([-1.2, 1.0]), 0.2, 1e-10, max_steps=4000)
     assert ok
     np.testing.assert_allclose(theta, [1.0, 1.0], atol=1e-4)
+
+
+def test_significantly_better_needs_the_data_noise_and_the_mc_jitter():
+    """chi^2 must drop by SIGNIFICANCE^2 plus SIGNIFICANCE sqrt(2) times the MC
+    standard deviation of chi^2; that standard deviation, 2 sqrt(sum r^2
+    sigma_mc^2 / sigma^4), is checked against the spread of chi^2 over 2e4
+    draws of the MC noise (1.6 percent sampling error on a standard deviation;
+    the formula drops the second-order term, 0.3 percent here)."""
+    rel = np.full(24, 0.07)
+    scene = SimpleNamespace(rel_uncertainty=rel, shape=None)
+    base = np.linspace(-1.0, 1.0, 24) * 0.07
+    no_mc = rel.copy()
+
+    def scaled(chi2):
+        return base * math.sqrt(chi2 / np.sum((base / no_mc) ** 2)), no_mc
+
+    assert _significantly_better(scene, scaled(10.0), scaled(10.0 - SIGNIFICANCE**2 - 0.01))
+    assert not _significantly_better(scene, scaled(10.0), scaled(10.0 - SIGNIFICANCE**2 + 0.01))
+    # with MC noise in sigma the bar rises by the jitter of chi^2
+    mc = np.full(24, 0.01)
+    sigma = np.sqrt(rel**2 + mc**2)
+    r = base * 3
+    jitter = 2 * math.sqrt(np.sum(r**2 * mc**2 / sigma**4))
+    draws = np.random.default_rng(5).normal(size=(20_000, 24)) * mc
+    spread = np.std(np.sum(((r + draws) / sigma) ** 2, axis=1))
+    assert abs(spread / jitter - 1) < 0.05, (spread, jitter)
+    c = np.sum((r / sigma) ** 2)
+    bar = SIGNIFICANCE**2 + SIGNIFICANCE * math.sqrt(2) * jitter
+    lower = lambda d: r * math.sqrt((c - d) / c)  # chi^2 lower by d, jitter no larger
+    assert _significantly_better(scene, (r, sigma), (lower(bar + 0.01), sigma))
+    assert not _significantly_better(scene, (r, sigma), (lower(bar - 0.01), sigma))
+    assert not _significantly_better(scene, (r, sigma), (None, None))  # failed walks are never better
 
 
 # --- a tiny dataset ---------------------------------------------------------------

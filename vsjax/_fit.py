@@ -393,41 +393,61 @@ def _gauss_newton(scene, gamma, photons, theta, settings, max_iterations=10, hol
     surface where a simplex stalls in a jitter pit; steps are not required to
     lower Phi (a comparison of nearby points is jitter-dominated) but are
     limited to `_MAX_STEP`.  `hold_g`: the steps move mu alone (an anchored
-    fit, `fit_wavelength`).  Returns (theta, Phi, evaluations, converged)."""
-    evaluations, best, stale = 0, (math.inf, theta), 0
+    fit, `fit_wavelength`).  Returns (theta, Phi, evaluations, converged,
+    (residuals, their standard deviations) at theta)."""
+    evaluations, best, stale = 0, (math.inf, theta, None, None), 0
+    dirs = np.eye(2)[:1] if hold_g else np.eye(2)
     for _ in range(max_iterations):
-        pts = np.stack([theta, theta + FD_STEP * np.eye(2)[0], theta + FD_STEP * np.eye(2)[1]])
-        r, f, _ = _profiled_points(scene, gamma, photons, pts)
+        pts = np.concatenate([theta[None, :], theta + FD_STEP * dirs])
+        r, f, sigma = _profiled_points(scene, gamma, photons, pts)
         f0 = float(f[0])
-        evaluations += 3
+        evaluations += len(pts)
         # at the noise floor the iterates wander in the jitter: keep the best
         # point seen and stop once two iterations in a row have not improved it
         if f0 < best[0] * (1 - settings.rtol):
-            best, stale = (f0, theta), 0
+            best, stale = (f0, theta, r[0], sigma[0]), 0
         else:
             stale += 1
             if f0 < best[0]:
-                best = (f0, theta)
+                best = (f0, theta, r[0], sigma[0])
             if stale >= 2:
-                return best[1], best[0], evaluations, True
-        J = (r[1:] - r[0]).T / FD_STEP  # (2C, 2)
-        if hold_g:
-            step = np.array([-(J[:, 0] @ r[0]) / max(float(J[:, 0] @ J[:, 0]), 1e-300), 0.0])
-        else:
-            step = np.linalg.lstsq(J, -r[0], rcond=None)[0]
+                return best[1], best[0], evaluations, True, best[2:]
+        J = (r[1:] - r[0]).T / FD_STEP  # (2C, 2), or (2C, 1) holding g
+        step = np.linalg.lstsq(J, -r[0], rcond=None)[0]
+        step = np.array([step[0], 0.0]) if hold_g else step
         step = step * min(1.0, _MAX_STEP / max(np.max(np.abs(step)), 1e-300))
         if np.max(np.abs(step)) < settings.rtol:
-            return best[1], best[0], evaluations, True
+            return best[1], best[0], evaluations, True, best[2:]
         theta = theta + step
-    return best[1], best[0], evaluations, False
+    return best[1], best[0], evaluations, False, best[2:]
 
 
 _MAX_STEP = 0.3  # a trust region: at most a factor e^0.3 in mu per iteration
 
-# a move along the valley of an anchored fit (`fit_wavelength`) must lower
-# Phi by more than this many standard deviations of its MC jitter and chi^2 by
-# more than its square
+# an anchored fit (`fit_wavelength`) lets g go only where that lowers chi^2
+# by more than this squared plus this many standard deviations of the
+# difference's MC jitter
 SIGNIFICANCE = 2.0
+
+
+def _significantly_better(scene, held, free) -> bool:
+    """Whether the residuals `free` (r, sigma) fit significantly better than
+    `held`: chi^2 lower by more than SIGNIFICANCE^2 (the data's noise) plus
+    SIGNIFICANCE sqrt(2) times the MC standard deviation of chi^2 (the walks'
+    jitter, which a search's best point is selected on), from the MC part
+    of each sigma: var(chi^2) = sum 4 r^2 sigma_mc^2 / sigma^4."""
+    rel = np.asarray(scene.rel_uncertainty, float)
+    if scene.shape is not None:
+        rel = np.concatenate([rel, np.asarray(scene.shape.rel, float)])
+
+    def chi2_jitter(r, sigma):
+        mc2 = np.maximum(sigma**2 - rel**2, 0.0)
+        return float(np.sum((r / sigma) ** 2)), 2 * math.sqrt(float(np.sum(r**2 * mc2 / sigma**4)))
+
+    if free[0] is None or held[0] is None:  # failed walks on one side: the other is better
+        return held[0] is None and free[0] is not None
+    (c_held, j_held), (c_free, j_free) = chi2_jitter(*held), chi2_jitter(*free)
+    return c_held - c_free > SIGNIFICANCE**2 + SIGNIFICANCE * math.sqrt(2) * max(j_held, j_free)
 
 
 # offsets along the valley (`_along_valley`) in (log mu, atanh g); +-0.75 spans
@@ -435,7 +455,7 @@ SIGNIFICANCE = 2.0
 _VALLEY_OFFSETS = np.array([[-0.75, -0.5, -0.25], [0.25, 0.5, 0.75]])
 
 
-def _along_valley(scene, gamma, photons, theta, f0, J, Rs, Ts, kappa, anchored=False):
+def _along_valley(scene, gamma, photons, theta, f0, J, Rs, Ts, kappa):
     """A move along the direction the data pin least, or None.
 
     NOTE: along that direction a secant step of FD_STEP moves the residuals by
@@ -445,10 +465,7 @@ def _along_valley(scene, gamma, photons, theta, f0, J, Rs, Ts, kappa, anchored=F
     3.2e-4 against 1.8e-4 at the truth).  Phi at six points along the weakest
     direction of the final Jacobian, with f0 at theta, gives a least-squares
     parabola over the jitter; its vertex is taken only if Phi there, evaluated,
-    is below f0, and for an `anchored` fit only if the drop is significant:
-    more than SIGNIFICANCE sqrt(2) times the parabola's residual scatter (the
-    jitter of Phi, so not MC noise) and more than SIGNIFICANCE^2 in chi^2
-    (so not the data's noise).  Returns (theta or None, evaluations)."""
+    is below f0.  Returns (theta or None, evaluations)."""
     mu, g = math.exp(theta[0]), math.tanh(theta[1])
     v = np.asarray(_uncertainty(scene, J, Rs, Ts, mu, kappa, g, gamma)["weakest"])
     d = np.array([v[0], v[2]])  # kappa follows by the profile
@@ -458,21 +475,14 @@ def _along_valley(scene, gamma, photons, theta, f0, J, Rs, Ts, kappa, anchored=F
     lo, hi = _VALLEY_OFFSETS
     f_lo_hi = _profiled_points(scene, gamma, photons, theta + np.concatenate([lo, hi])[:, None] * d)[1]
     t = np.concatenate([lo, [0.0], hi])
-    f_t = np.concatenate([f_lo_hi[:3], [f0], f_lo_hi[3:]])
-    (a, b, c), rss, *_ = np.polyfit(t, f_t, 2, full=True)
+    a, b, _ = np.polyfit(t, np.concatenate([f_lo_hi[:3], [f0], f_lo_hi[3:]]), 2)
     if not a > 0:
         return None, 6
     tv = float(np.clip(-b / (2 * a), t[0], t[-1]))
     pts = theta + np.array([tv - 0.05, tv, tv + 0.05])[:, None] * d
-    r, fv, sigma = _profiled_points(scene, gamma, photons, pts)
+    fv = _profiled_points(scene, gamma, photons, pts)[1]
     i = int(np.argmin(fv))
-    drop = f0 - fv[i]
-    if anchored:
-        jitter = math.sqrt(float(rss[0]) / (len(t) - 3)) if len(rss) else 0.0
-        per_chi2 = fv[i] / np.sum((r[i] / sigma[i]) ** 2)  # Phi per unit of chi^2 there
-        if not (drop > SIGNIFICANCE * math.sqrt(2) * jitter and drop > SIGNIFICANCE**2 * per_chi2):
-            return None, 9
-    return (pts[i] if drop > 0 else None), 9
+    return (pts[i] if fv[i] < f0 else None), 9
 
 
 def sized(scene: Scene, photons: int) -> Scene:
@@ -495,9 +505,10 @@ def fit_wavelength(
     {mu, kappa, g} (default `DEFAULT_START`), the settings; `warm`: the start is
     close (a neighbouring wavelength's or Gamma's optimum), so Gauss-Newton
     skips its wide first stage; `anchored` (Gauss-Newton only, implies
-    `warm`): the start is a neighbouring wavelength's optimum, whose g is held
-    while mu moves (kappa profiled), and g moves along the valley only where
-    this wavelength's data say so significantly (`_along_valley`).
+    `warm`): the start is a neighbouring wavelength's optimum; its g is held
+    while mu moves (kappa profiled), and then let go, which is kept only where
+    it fits significantly better (`_significantly_better`; then the search
+    along the valley follows as in any fit).
 
     NOTE: why anchored.  On thick plates the data pin the transport mean free
     path and mu_a, not mu and g apart; along that mu-g valley the plain
@@ -507,7 +518,10 @@ def fit_wavelength(
     PMMA, Gamma fixed, quick preset, 460-660 nm: mu +47, +32, +13, -15, -12
     percent off, kappa with it).  Holding g is the physics of the sweep: a
     scatterer's anisotropy changes slowly with the wavelength, its
-    scattering coefficient fast (Mie particles larger than the wavelength).
+    scattering coefficient fast (Mie particles larger than the wavelength;
+    the paper's g changes by under 5 percent over the spectrum).  Letting g
+    go afterwards keeps it free where the data do pin it (thin plates, the
+    BTDF shape).
     """
     check_range("gamma", gamma, 0, low_open=True)
     t0 = time.perf_counter()
@@ -522,10 +536,22 @@ def fit_wavelength(
     theta = _to_theta(start["mu"], start["kappa"], start["g"], m)
     stages, evaluations = [], 0
     if m == "gauss-newton":
-        for photons in (settings.photons,) if warm or anchored else (settings.photons_start, settings.photons):
-            theta, f, ev, ok = _gauss_newton(scene, gamma, photons, theta, settings, hold_g=anchored)
-            evaluations += ev
-            stages.append(dict(photons=photons, phi=f, evaluations=ev, ok=ok))
+        held = False
+        if anchored:
+            # g held, then let go; the second kept only if significantly better
+            fits = [_gauss_newton(scene, gamma, settings.photons, theta, settings, hold_g=True)]
+            fits.append(_gauss_newton(scene, gamma, settings.photons, fits[0][0], settings))
+            held = not _significantly_better(scene, fits[0][4], fits[1][4])
+            for k, (_, f, ev, ok, _) in enumerate(fits):
+                evaluations += ev
+                stages.append(dict(photons=settings.photons, step="g held" if k == 0 else "g free", phi=f, evaluations=ev, ok=ok,
+                                   kept=held == (k == 0)))
+            theta, f, _, ok, _ = fits[0 if held else 1]
+        else:
+            for photons in (settings.photons,) if warm else (settings.photons_start, settings.photons):
+                theta, f, ev, ok, _ = _gauss_newton(scene, gamma, photons, theta, settings)
+                evaluations += ev
+                stages.append(dict(photons=photons, phi=f, evaluations=ev, ok=ok))
         status = "converged" if ok else "max_iterations"
     else:
         theta, status, evaluations = _simplex_stages(scene, gamma, theta, settings, stages)
@@ -535,8 +561,8 @@ def fit_wavelength(
     theta2 = np.array([math.log(mu), math.atanh(g)])
     kappa, (R, T, Rs, Ts), J = _linearized(scene, gamma, settings.photons, theta2, kappa)
     evaluations += 5
-    if m == "gauss-newton":
-        moved, ev = _along_valley(scene, gamma, settings.photons, theta2, f, J, Rs, Ts, kappa, anchored=anchored)
+    if m == "gauss-newton" and not held:
+        moved, ev = _along_valley(scene, gamma, settings.photons, theta2, f, J, Rs, Ts, kappa)
         evaluations += ev
         stages.append(dict(photons=settings.photons, step="valley", evaluations=ev, moved=moved is not None))
         if moved is not None:

@@ -42,7 +42,11 @@ per wavelength), written to `out` after every wavelength and resumed from it.
 2. Sweep: the central wavelength first (several starts, the first from the
    Gamma search's fit nearest the chosen Gamma, moved to keep its mean cosine;
    distinct minima are recorded), then outwards in both directions, each wavelength warm-started
-   from its finished neighbour.  Where the warm-started fit is much worse than
+   from its finished neighbour and anchored there (`fit_wavelength(anchored=True)`): g is held
+   while mu follows the transport path (kappa profiled), and g moves along the mu-g valley only
+   where this wavelength's data say so significantly, as the paper finds g changing by under 5
+   percent over the spectrum; without it the fits took each wavelength's noise along the valley
+   the data of thick plates leave open.  Where the warm-started fit is much worse than
    the neighbour's (Phi more than `SUSPICIOUS` times larger) a second start from
    the default point is tried; when the two land apart, the one closer to the
    neighbour (continuity, as in the paper) is kept unless its Phi is clearly
