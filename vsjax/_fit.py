@@ -256,9 +256,9 @@ def _points(scene, gamma, thetas, keys, counts, shape, kappas, profile):
     count: the walks' tally, kappa (profiled from them where `profile`, else
     the given one), the joint residuals and their standard deviations
     (`joint_terms`; the shape's walks only where `shape`, else they follow no
-    photons and its terms are NaN).  Every walk of a fit goes through this one program: a second
-    program with its own copy of the walk cost 7-15 s more of compiling on
-    rough faces."""
+    photons and its terms are NaN).  Every walk of a fit goes through this one
+    program: a second program with its own copy of the walk cost 7-15 s more
+    of compiling on rough faces."""
 
     def one(a):
         theta, key, count, with_shape, kappa, prof = a
