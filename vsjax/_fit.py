@@ -436,6 +436,8 @@ def _significantly_better(scene, held, free) -> bool:
     SIGNIFICANCE sqrt(2) times the MC standard deviation of chi^2 (the walks'
     jitter, which a search's best point is selected on), from the MC part
     of each sigma: var(chi^2) = sum 4 r^2 sigma_mc^2 / sigma^4."""
+    if free[0] is None or held[0] is None:  # failed walks on one side: the other is better
+        return held[0] is None and free[0] is not None
     rel = np.asarray(scene.rel_uncertainty, float)
     if scene.shape is not None:
         rel = np.concatenate([rel, np.asarray(scene.shape.rel, float)])
@@ -444,8 +446,6 @@ def _significantly_better(scene, held, free) -> bool:
         mc2 = np.maximum(sigma**2 - rel**2, 0.0)
         return float(np.sum((r / sigma) ** 2)), 2 * math.sqrt(float(np.sum(r**2 * mc2 / sigma**4)))
 
-    if free[0] is None or held[0] is None:  # failed walks on one side: the other is better
-        return held[0] is None and free[0] is not None
     (c_held, j_held), (c_free, j_free) = chi2_jitter(*held), chi2_jitter(*free)
     return c_held - c_free > SIGNIFICANCE**2 + SIGNIFICANCE * math.sqrt(2) * max(j_held, j_free)
 
