@@ -429,10 +429,10 @@ def test_resume_after_interruptions_in_the_gamma_search_and_between_wavelengths(
 
 
 def test_resume_refuses_other_settings(sphere_data, tmp_path):
-    out = str(tmp_path / "r.nc")
-    fit_dataset(sphere_data, gamma=1.5, settings=SMALL, central_starts=1, wavelengths=[560.0], out=out)
+    out, tiny = str(tmp_path / "r.nc"), dataclasses.replace(SMALL, photons=500, photons_start=250)
+    fit_dataset(sphere_data, gamma=1.5, settings=tiny, central_starts=1, wavelengths=[560.0], out=out)
     with pytest.raises(ValueError, match="other data or settings"):
-        fit_dataset(sphere_data, gamma=2.0, settings=SMALL, central_starts=1, wavelengths=[560.0], out=out)
+        fit_dataset(sphere_data, gamma=2.0, settings=tiny, central_starts=1, wavelengths=[560.0], out=out)
 
 
 def test_bad_fit_input_names_the_field(sphere_data):

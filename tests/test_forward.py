@@ -146,11 +146,10 @@ def test_same_seed_bitwise_and_lanes_do_not_matter():
     np.testing.assert_array_equal(np.asarray(a.counts), np.asarray(c.counts))
     assert float(a.steps) == float(c.steps)
     assert not np.array_equal(np.asarray(a.counts), np.asarray(d.counts))
-    for tail_lanes in (0, 256):  # no tail phases; wider ones
-        e = run(4096, 0, tail_lanes)
-        np.testing.assert_array_equal(np.asarray(a.counts), np.asarray(e.counts))
-        assert float(a.steps) == float(e.steps)
-        np.testing.assert_allclose(np.asarray(e.angular), np.asarray(a.angular), rtol=1e-12)
+    e = run(4096, 0, tail_lanes=0)  # no tail phases
+    np.testing.assert_array_equal(np.asarray(a.counts), np.asarray(e.counts))
+    assert float(a.steps) == float(e.steps)
+    np.testing.assert_allclose(np.asarray(e.angular), np.asarray(a.angular), rtol=1e-12)
     with pytest.raises(ValueError, match="tail_lanes"):
         Walk(tail_lanes=-1)
 

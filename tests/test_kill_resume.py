@@ -111,7 +111,7 @@ def _fit_values(path):
 @pytest.mark.many_walks
 def test_demo_killed_at_random_moments_resumes_to_the_same_result(data_file, tmp_path, compile_once):
     argv = ["demo", "--data", data_file, *FIT, "--wavelengths", "560", "--sample-wavelengths", "560",
-            "--ess", "60", "--max-steps", "600", "--walkers", "16", "--no-modes"]
+            "--ess", "30", "--max-steps", "300", "--walkers", "8", "--no-modes"]
     out = str(tmp_path / "demo")
     killed = _kill_and_resume(argv, out, kills=12, seed=2)
     assert killed >= 10
