@@ -39,6 +39,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -380,7 +381,17 @@ def _linearized(scene, gamma, photons, theta, kappa=None):
     return float(kappas[0]), tuple(np.asarray(x, float) for x in centre), (np.asarray(Ja, float), np.asarray(Jb, float))
 
 
-def _gauss_newton(scene, gamma, photons, theta, settings, max_iterations=10, hold_g=False):
+class _Descent(NamedTuple):
+    """`_gauss_newton`'s result; `fit`: (residuals, their standard deviations) at theta."""
+
+    theta: np.ndarray
+    phi: float
+    evaluations: int
+    converged: bool
+    fit: tuple
+
+
+def _gauss_newton(scene, gamma, photons, theta, settings, max_iterations=10, hold_g=False) -> _Descent:
     """Gauss-Newton on the residual vector over (log mu, atanh g), kappa
     profiled, with a secant Jacobian from forward differences of `FD_STEP`
     recomputed at every iterate.
@@ -393,8 +404,7 @@ def _gauss_newton(scene, gamma, photons, theta, settings, max_iterations=10, hol
     surface where a simplex stalls in a jitter pit; steps are not required to
     lower Phi (a comparison of nearby points is jitter-dominated) but are
     limited to `_MAX_STEP`.  `hold_g`: the steps move mu alone (an anchored
-    fit, `fit_wavelength`).  Returns (theta, Phi, evaluations, converged,
-    (residuals, their standard deviations) at theta)."""
+    fit, `fit_wavelength`)."""
     evaluations, best, stale = 0, (math.inf, theta, None, None), 0
     dirs = np.eye(2)[:1] if hold_g else np.eye(2)
     for _ in range(max_iterations):
@@ -411,15 +421,15 @@ def _gauss_newton(scene, gamma, photons, theta, settings, max_iterations=10, hol
             if f0 < best[0]:
                 best = (f0, theta, r[0], sigma[0])
             if stale >= 2:
-                return best[1], best[0], evaluations, True, best[2:]
+                return _Descent(best[1], best[0], evaluations, True, best[2:])
         J = (r[1:] - r[0]).T / FD_STEP  # (2C, 2), or (2C, 1) holding g
         step = np.linalg.lstsq(J, -r[0], rcond=None)[0]
         step = np.array([step[0], 0.0]) if hold_g else step
         step = step * min(1.0, _MAX_STEP / max(np.max(np.abs(step)), 1e-300))
         if np.max(np.abs(step)) < settings.rtol:
-            return best[1], best[0], evaluations, True, best[2:]
+            return _Descent(best[1], best[0], evaluations, True, best[2:])
         theta = theta + step
-    return best[1], best[0], evaluations, False, best[2:]
+    return _Descent(best[1], best[0], evaluations, False, best[2:])
 
 
 _MAX_STEP = 0.3  # a trust region: at most a factor e^0.3 in mu per iteration
@@ -540,12 +550,12 @@ def fit_wavelength(
         if anchored:
             # g held, then let go; the second kept only if significantly better
             fits = [_gauss_newton(scene, gamma, settings.photons, theta, settings, hold_g=True)]
-            fits.append(_gauss_newton(scene, gamma, settings.photons, fits[0][0], settings))
-            held = not _significantly_better(scene, fits[0][4], fits[1][4])
-            for k, (_, f, ev, ok, _) in enumerate(fits):
-                evaluations += ev
-                stages.append(dict(photons=settings.photons, step="g held" if k == 0 else "g free", phi=f, evaluations=ev, ok=ok,
-                                   kept=held == (k == 0)))
+            fits.append(_gauss_newton(scene, gamma, settings.photons, fits[0].theta, settings))
+            held = not _significantly_better(scene, fits[0].fit, fits[1].fit)
+            for k, d in enumerate(fits):
+                evaluations += d.evaluations
+                stages.append(dict(photons=settings.photons, step="g held" if k == 0 else "g free", phi=d.phi,
+                                   evaluations=d.evaluations, ok=d.converged, kept=held == (k == 0)))
             theta, f, _, ok, _ = fits[0 if held else 1]
         else:
             for photons in (settings.photons,) if warm else (settings.photons_start, settings.photons):
