@@ -16,9 +16,18 @@ machine-wide choice.
 
 import os
 
-# programs that compile faster than this are not worth a file
-MIN_COMPILE_S = 0.5
-MAX_BYTES = 2 * 1024**3  # least recently used entries go beyond this
+# Every program gets a file, the small ones too: a vsjax process compiles
+# some 800 small programs (array operations outside the walks, the sampler's
+# steps) beside its walks, and with only those over 0.5 s cached a resumed demo
+# job still spent about 25 s compiling them (measured, the kill-and-resume
+# job of tests/test_kill_resume.py on a slowed 2-core machine: 56-60 s warm
+# with 0.5 s, 31-36 s with every program cached; 836 files, 4.2 MB).
+MIN_COMPILE_S = 0.0
+# NOTE: no size limit.  With one, JAX's cache lists and stats every entry at
+# each write (jax/_src/lru_cache.py), quadratic in the entries: thousands of
+# small ones would cost more than they save.  The folder grows by a few MB per
+# new scene; deleting it is safe.
+MAX_BYTES = -1
 
 
 def default_cache_dir() -> str | None:
