@@ -450,6 +450,9 @@ def test_bad_fit_input_names_the_field(sphere_data):
         fit_dataset(sphere_data, gamma=1.5, joint_shape="yes")
     with pytest.raises(ValueError, match="shape_weight"):
         build_scene(sphere_data, 560.0, shape_plate="a", shape_weight=0.0)
+    with pytest.raises(ValueError, match="anchored = True needs method = 'gauss-newton'"):  # refused before any walk
+        fit_wavelength(build_scene(sphere_data, 560.0, photons=10, steps=10), 1.5, settings=FitSettings(method="profile"),
+                       anchored=True)
 
 
 # --- against an independent code: adding-doubling (iadpython) ----------------------

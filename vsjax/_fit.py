@@ -534,6 +534,9 @@ def fit_wavelength(
     BTDF shape).
     """
     check_range("gamma", gamma, 0, low_open=True)
+    if anchored and settings.method != "gauss-newton":
+        raise ValueError(f"anchored = True needs method = 'gauss-newton' (the simplex methods have no held-g stage), "
+                         f"not {settings.method!r}")
     t0 = time.perf_counter()
     # every stage on the program of the final photon count: fewer photons
     # (`photons_start`) run as fast in it (its lanes narrow as photons end;

@@ -651,8 +651,9 @@ def fit_dataset(
             near = min(searched, key=lambda f: abs(f.gamma - g_here))
             g_near = _g_keeping(near.mean_cosine, g_here)
             starts[0], warm[0] = dict(mu=near.mu, kappa=near.kappa, g=G_OUT_OF_REACH if g_near is None else g_near), True
-        # from the neighbour's optimum: anchored there (its g held unless these data say otherwise)
-        anchored = neighbour is not None and not searched
+        # from the neighbour's optimum: anchored there (its g held unless these
+        # data say otherwise); the simplex methods stay the paper's plain warm start
+        anchored = neighbour is not None and not searched and settings.method == "gauss-newton"
         fits = [fit_wavelength(scene, g_here, s, settings, warm=w_, anchored=anchored) for s, w_ in zip(starts, warm)]
         if neighbour is not None and fits[0].phi > SUSPICIOUS * max(neighbour.phi, 1e-12):
             fits.append(fit_wavelength(scene, g_here, base, settings))
