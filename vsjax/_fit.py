@@ -31,13 +31,7 @@ is a traced argument: every stage reuses one compilation, and by common random
 numbers the first photons of every stage are the same walks, so the surface
 only sharpens.  Stopping below the MC noise is pointless: the default tolerance
 (1e-3 in log mu and atanh g, i.e. 0.1 percent in mu) sits below the parameter
-scatter that the standard preset's MC noise causes.  Gauss-Newton stops after
-two iterations that do not lower Phi by more than its MC standard deviation
-(`_phi_jitter`); with `rtol` alone as the bar (3e-3 of Phi in the quick preset,
-against a jitter near 10 percent) it went on wandering in the jitter
-(measured, cold fits: the bundled PMMA at 560 nm, quick preset, 50 -> 38
-evaluations; the three thin plates of `benchmarks/fit.py` on seeds 0-2, 44,
-49, 56 -> 38, 43, 38; the standard preset's 43 unchanged).
+scatter that the standard preset's MC noise causes.
 """
 
 from __future__ import annotations
