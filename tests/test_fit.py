@@ -21,7 +21,7 @@ import pytest
 import xarray as xr
 
 import vsjax
-from vsjax._fit import SIGNIFICANCE, FitSettings, _phi_jitter, _significantly_better, evaluate, fit_chi2, fit_wavelength, nelder_mead
+from vsjax._fit import SIGNIFICANCE, FitSettings, _significantly_better, evaluate, fit_chi2, fit_wavelength, nelder_mead
 from vsjax._objective import (
     SHAPE_PHOTONS, SHAPE_STREAM, build_scene, goniometer_for, model_values, normal_btdf_rings, phi_at_kappa, profile_kappa,
     scene_tally, shape_residuals, shape_rings,
@@ -97,29 +97,6 @@ def test_significantly_better_needs_the_data_noise_and_the_mc_jitter():
     assert _significantly_better(scene, (r, sigma), (lower(bar + 0.01), sigma))
     assert not _significantly_better(scene, (r, sigma), (lower(bar - 0.01), sigma))
     assert not _significantly_better(scene, (r, sigma), (None, None))  # failed walks are never better
-
-
-def test_phi_jitter_is_the_spread_of_phi_over_mc_noise():
-    """Gauss-Newton's bar for an improvement (`_phi_jitter`), 2 sqrt(sum r^2
-    sd(r)^2), against the spread of Phi over 2e4 draws of relative MC noise in
-    the model values (1.6 percent sampling error on a standard deviation),
-    with the 45-degree weight 1/2 and a shape part of weight 1/4; and zero
-    where the sigmas hold no MC part."""
-    C, rings = 12, 5
-    weight = np.where(np.arange(C) % 4 == 3, 0.5, 1.0)
-    rel = np.full(2 * C, 0.07)
-    shape = SimpleNamespace(rel=np.full(rings, 0.05), weight=0.25, f_E=np.ones(rings))
-    scene = SimpleNamespace(rel_uncertainty=rel, weight=weight, shape=shape)
-    w = np.concatenate([weight, weight, np.full(rings, 0.25)])
-    ratio = 1 + np.linspace(-0.15, 0.2, 2 * C + rings)  # m / d
-    r = np.sqrt(w) * (ratio - 1)
-    e = np.linspace(0.005, 0.02, 2 * C + rings)
-    sigma = np.sqrt(np.concatenate([rel, shape.rel]) ** 2 + e**2)
-    draws = ratio * (1 + np.random.default_rng(7).normal(size=(20_000, r.size)) * e)
-    spread = np.std(np.sum(w * (draws - 1) ** 2, axis=1))
-    jitter = _phi_jitter(scene, r, sigma)
-    assert abs(spread / jitter - 1) < 0.05, (spread, jitter)
-    assert _phi_jitter(scene, r, np.concatenate([rel, shape.rel])) == 0.0
 
 
 # --- a tiny dataset ---------------------------------------------------------------

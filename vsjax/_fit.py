@@ -405,7 +405,7 @@ def _gauss_newton(scene, gamma, photons, theta, settings, max_iterations=10, hol
     lower Phi (a comparison of nearby points is jitter-dominated) but are
     limited to `_MAX_STEP`.  `hold_g`: the steps move mu alone (an anchored
     fit, `fit_wavelength`)."""
-    evaluations, best, stale = 0, (math.inf, theta, None, None, 0.0), 0
+    evaluations, best, stale = 0, (math.inf, theta, None, None), 0
     dirs = np.eye(2)[:1] if hold_g else np.eye(2)
     for _ in range(max_iterations):
         pts = np.concatenate([theta[None, :], theta + FD_STEP * dirs])
@@ -413,41 +413,23 @@ def _gauss_newton(scene, gamma, photons, theta, settings, max_iterations=10, hol
         f0 = float(f[0])
         evaluations += len(pts)
         # at the noise floor the iterates wander in the jitter: keep the best
-        # point seen and stop once two iterations in a row have not improved
-        # it by more than Phi's MC standard deviation there (a smaller fall is
-        # the jitter of the walks, not the data)
-        if f0 < best[0] - max(settings.rtol * best[0], best[4]):
-            best, stale = (f0, theta, r[0], sigma[0], _phi_jitter(scene, r[0], sigma[0])), 0
+        # point seen and stop once two iterations in a row have not improved it
+        if f0 < best[0] * (1 - settings.rtol):
+            best, stale = (f0, theta, r[0], sigma[0]), 0
         else:
             stale += 1
             if f0 < best[0]:
-                best = (f0, theta, r[0], sigma[0], best[4])
+                best = (f0, theta, r[0], sigma[0])
             if stale >= 2:
-                return _Descent(best[1], best[0], evaluations, True, best[2:4])
+                return _Descent(best[1], best[0], evaluations, True, best[2:])
         J = (r[1:] - r[0]).T / FD_STEP  # (2C, 2), or (2C, 1) holding g
         step = np.linalg.lstsq(J, -r[0], rcond=None)[0]
         step = np.array([step[0], 0.0]) if hold_g else step
         step = step * min(1.0, _MAX_STEP / max(np.max(np.abs(step)), 1e-300))
         if np.max(np.abs(step)) < settings.rtol:
-            return _Descent(best[1], best[0], evaluations, True, best[2:4])
+            return _Descent(best[1], best[0], evaluations, True, best[2:])
         theta = theta + step
-    return _Descent(best[1], best[0], evaluations, False, best[2:4])
-
-
-def _phi_jitter(scene, r, sigma) -> float:
-    """The MC standard deviation of Phi = sum r^2 at one point, to first
-    order: var(Phi) = sum 4 r^2 sd(r)^2.  A residual r = sqrt(w) (m/d - 1)
-    whose model value m has the relative MC error e (the MC part of its
-    sigma, `joint_terms`: the declared uncertainty and e in quadrature)
-    has sd(r) = (sqrt(w) + r) e."""
-    rel = np.asarray(scene.rel_uncertainty, float)
-    w = np.tile(np.asarray(scene.weight, float), 2)
-    if scene.shape is not None:
-        rel = np.concatenate([rel, np.asarray(scene.shape.rel, float)])
-        w = np.concatenate([w, np.full(np.asarray(scene.shape.f_E).size, float(scene.shape.weight))])
-    r = np.asarray(r, float)
-    sd = (np.sqrt(w) + r) * np.sqrt(np.maximum(np.asarray(sigma, float) ** 2 - rel**2, 0.0))
-    return 2 * math.sqrt(float(np.sum(r**2 * sd**2)))
+    return _Descent(best[1], best[0], evaluations, False, best[2:])
 
 
 _MAX_STEP = 0.3  # a trust region: at most a factor e^0.3 in mu per iteration
