@@ -404,7 +404,16 @@ def _gauss_newton(scene, gamma, photons, theta, settings, max_iterations=10, hol
     surface where a simplex stalls in a jitter pit; steps are not required to
     lower Phi (a comparison of nearby points is jitter-dominated) but are
     limited to `_MAX_STEP`.  `hold_g`: the steps move mu alone (an anchored
-    fit, `fit_wavelength`)."""
+    fit, `fit_wavelength`).
+
+    NOTE: an iterate counts as an improvement when Phi falls by `rtol`
+    relative, not by Phi's MC standard deviation: along a common-random-number
+    descent the falls are far less noisy than Phi itself.  Measured (the
+    demo's cold search fit, bundled PMMA, 560 nm, Gamma 1.5, quick preset,
+    the BTDF shape joined): falls of 0.16-0.2 in Phi at a standard deviation
+    of 0.22 were each real; with that bar the fit stopped at a joint Phi of
+    0.73 instead of 0.57, chi^2 107 instead of 72.7, and moved the search's
+    Gamma from 1.73 to 3.13."""
     evaluations, best, stale = 0, (math.inf, theta, None, None), 0
     dirs = np.eye(2)[:1] if hold_g else np.eye(2)
     for _ in range(max_iterations):
