@@ -407,8 +407,9 @@ def _gauss_newton(scene, gamma, photons, theta, settings, max_iterations=10, hol
     fit, `fit_wavelength`).
 
     NOTE: an iterate counts as an improvement when Phi falls by `rtol`
-    relative, not by Phi's MC standard deviation: along a common-random-number
-    descent the falls are far less noisy than Phi itself.  Measured (the
+    relative, not by Phi's MC standard deviation (its spread over independent
+    walks): successive iterates share their random numbers, and their
+    falls were real at less than that standard deviation.  Measured (the
     demo's cold search fit, bundled PMMA, 560 nm, Gamma 1.5, quick preset,
     the BTDF shape joined): falls of 0.16-0.2 in Phi at a standard deviation
     of 0.22 were each real; with that bar the fit stopped at a joint Phi of
