@@ -76,10 +76,12 @@ def _intact(folder):
 
 def _kill_and_resume(argv, folder, kills, seed):
     """The reference run's wall time T and the start-up time t0 (Python, JAX,
-    vsjax imported: `--help`); then `kills` runs, each killed with SIGKILL at
-    t0 + U(0, 2) (T - t0) / kills, so that the kills spread over the whole job,
-    every file checked after each kill; then a run to the end.  Returns the
-    number of runs actually killed."""
+    vsjax imported: `--help`); then runs, the i-th killed with SIGKILL at
+    t0 + U(0, 2) (1 + i / kills) (T - t0) / kills, every file checked after
+    each kill, until one ends by itself: so the kills spread over the whole
+    job, each resumed run going a little further (T is the cold run's; the
+    resumed ones load its programs and take about half as long, but lose the
+    unfinished step at each kill).  Returns the number of kills."""
     t = time.perf_counter()
     subprocess.run(_command(["--help"]), check=True, capture_output=True)
     t0 = time.perf_counter() - t
@@ -87,20 +89,20 @@ def _kill_and_resume(argv, folder, kills, seed):
     assert subprocess.run(_command(argv + ["--out", folder + "_ref"]), capture_output=True).returncode in DONE
     T = time.perf_counter() - t
     rng = np.random.default_rng(seed)
-    killed = 0
-    for _ in range(kills):
-        p = subprocess.Popen(_command(argv + ["--out", folder]), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    for killed in range(4 * kills):
+        p = subprocess.Popen(_command(argv + ["--out", folder]), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         try:
-            p.wait(timeout=t0 + float(rng.uniform(0, 2)) * max(T - t0, 1.0) / kills)
+            # windows that widen with each restart: a step that cannot resume
+            # midway (one wavelength's fit) ends in one of them at last
+            _, err = p.communicate(timeout=t0 + float(rng.uniform(0, 2)) * (1 + killed / kills) * max(T - t0, 1.0) / kills)
+            assert p.returncode in DONE, err
+            return killed
         except subprocess.TimeoutExpired:
             p.send_signal(signal.SIGKILL)
-            p.wait()
-            killed += 1
+            p.communicate()
         if os.path.isdir(folder):
             _intact(folder)
-    last = subprocess.run(_command(argv + ["--out", folder]), capture_output=True, text=True)
-    assert last.returncode in DONE, last.stderr
-    return killed
+    raise AssertionError(f"{4 * kills} resumed runs did not finish the job")
 
 
 def _fit_values(path):
@@ -113,8 +115,11 @@ def test_demo_killed_at_random_moments_resumes_to_the_same_result(data_file, tmp
     argv = ["demo", "--data", data_file, *FIT, "--wavelengths", "560", "--sample-wavelengths", "560",
             "--ess", "30", "--max-steps", "300", "--walkers", "8", "--no-modes"]
     out = str(tmp_path / "demo")
-    killed = _kill_and_resume(argv, out, kills=12, seed=2)
-    assert killed >= 10
+    # each kill costs a restart (~4-7 s of the CI budget): twelve fixed
+    # windows and a last run took 250 s of one worker in the suite, these
+    # 140-180 s alone with 5 kills (2026-12-21)
+    killed = _kill_and_resume(argv, out, kills=8, seed=2)
+    assert killed >= 4
     for k, v in _fit_values(os.path.join(out + "_ref", "fit.nc")).items():
         np.testing.assert_array_equal(_fit_values(os.path.join(out, "fit.nc"))[k], v)
     ref, got = (json.load(open(os.path.join(d, "summary.json")))["wavelengths"] for d in (out + "_ref", out))
