@@ -78,6 +78,7 @@ _PARALLEL = r"""
 import json, sys
 import jax
 import numpy as np
+import vsjax
 from vsjax._instrument import Goniometer
 from vsjax._posterior import SampleSettings
 from vsjax._sampling import sample_dataset
@@ -85,10 +86,19 @@ from vsjax._fit import FitSettings
 from vsjax._sweep import fit_dataset
 from vsjax._synth import Noise, synthesize
 
-gon = Goniometer.from_points(np.arange(5.0, 90, 20.0), np.arange(30.0, 180, 60.0), incidence_deg=(0.0, 10.0, 20.0, 30.0, 45.0))
-ds = synthesize(dict(mu=0.1, kappa=0.01, g=0.7, gamma=2.0), [520.0, 560.0, 600.0], {"a": 0.2}, goniometer=gon,
-                brdf_incidences=(10.0, 20.0, 30.0, 45.0), btdf_incidences=(0.0,), photons=2000, steps=300, seed=3,
-                precision="float32", noise=Noise(rel=0.07, scale_max=0.03, seed=1))
+truth = dict(mu=0.1, kappa=0.01, g=0.7, gamma=2.0)
+if sys.argv[2] == "all":  # a goniometer's BRDF/BTDF, as the demo's data
+    gon = Goniometer.from_points(np.arange(5.0, 90, 20.0), np.arange(30.0, 180, 60.0), incidence_deg=(0.0, 10.0, 20.0, 30.0, 45.0))
+    ds = synthesize(truth, [520.0, 560.0, 600.0], {"a": 0.2}, goniometer=gon, brdf_incidences=(10.0, 20.0, 30.0, 45.0),
+                    btdf_incidences=(0.0,), photons=2000, steps=300, seed=3, precision="float32",
+                    noise=Noise(rel=0.07, scale_max=0.03, seed=1))
+else:  # integral R and T (with 7 percent noise): no angular walks to compile, 16 s less of the CI budget
+    angles = (10.0, 20.0, 30.0, 45.0)
+    est = vsjax.forward_batch([dict(thickness=0.2, n=1.495, **truth, incidence=a) for a in angles], photons=2000, steps=300,
+                              precision="float32")
+    rng = np.random.default_rng(1)
+    R, T = (np.array([float(getattr(e, q)) for e in est]) * (1 + 0.07 * rng.standard_normal((1, 3, 4))) for q in "RT")
+    ds = vsjax.make_dataset({"a": 0.2}, [520.0, 560.0, 600.0], incidence_deg=np.asarray(angles), R=R, T=T, n=1.495)
 tiny = SampleSettings(photons=300, steps=300, points=40, degree=3, kappa_nodes=5, kappa_degree=4, validation=8, walkers=16,
                       thin=2, chunk=100, max_steps=200, target_ess=10_000)
 starts = {w: dict(mu=0.1, kappa=0.01, g=0.7, gamma=2.0) for w in (520.0, 600.0)}
