@@ -137,17 +137,20 @@ def test_same_seed_bitwise_and_lanes_do_not_matter():
     args = (jnp.asarray(10.0), jnp.asarray(1.495), jnp.asarray(0.9), vsjax.HenyeyGreenstein(jnp.asarray(0.75)))
     grid = vsjax.AngularGrid(theta_edges=(0.0, 30.0, 60.0, 90.0), phi_edges=(0.0, 180.0))
 
-    def run(lanes, seed, tail_lanes=32):
+    def run(lanes, seed, tail_lanes):
         config = Walk(n_photons=5000, n_steps=STEPS, lanes=lanes, grid=grid, tail_lanes=tail_lanes)
         return eqx.filter_jit(walk)(config, *args, jax.random.key(seed), jnp.asarray(0.0))
 
-    a, b, c, d = run(4096, 0), run(4096, 0), run(512, 0), run(4096, 1)
+    # each tail phase is one more copy of the step to compile: two narrowings
+    # (4096 -> 1024 -> 256 lanes) test the gathering as well as three would
+    a, b, d = run(4096, 0, 256), run(4096, 0, 256), run(4096, 1, 256)
     np.testing.assert_array_equal(np.asarray(a.counts), np.asarray(b.counts))
-    np.testing.assert_array_equal(np.asarray(a.counts), np.asarray(c.counts))
-    assert float(a.steps) == float(c.steps)
     assert not np.array_equal(np.asarray(a.counts), np.asarray(d.counts))
     e = run(4096, 0, tail_lanes=0)  # no tail phases
     np.testing.assert_array_equal(np.asarray(a.counts), np.asarray(e.counts))
+    c = run(512, 0, tail_lanes=0)  # other lanes
+    np.testing.assert_array_equal(np.asarray(e.counts), np.asarray(c.counts))
+    assert float(a.steps) == float(c.steps)
     assert float(a.steps) == float(e.steps)
     np.testing.assert_allclose(np.asarray(e.angular), np.asarray(a.angular), rtol=1e-12)
     with pytest.raises(ValueError, match="tail_lanes"):
