@@ -62,6 +62,28 @@ import numpy as np
 import iadpython as iad
 
 IADPYTHON_VERSION = iad.__version__
+
+
+def _memoized(hg_legendre):
+    """iadpython's HG redistribution matrices (pure Python loops, 80 percent of
+    a call's time) depend only on g, the quadrature size and nodes; the test
+    cases share them (three albedos per g, the albedo-0 runs one for all), so
+    each is computed once.  The values are the function's own, bitwise."""
+    memo = {}
+
+    def cached(sample):
+        if sample.nu is None:
+            sample.update_quadrature()
+        key = (float(sample.g), int(sample.quad_pts), np.asarray(sample.nu, float).tobytes())
+        if key not in memo:
+            memo[key] = hg_legendre(sample)
+        return tuple(h.copy() for h in memo[key])
+
+    return cached
+
+
+# iadpython's start layer calls it as `iadpython.hg_legendre`
+iad.hg_legendre = _memoized(iad.hg_legendre)
 MAX_POINTS_PER_INTERVAL = 24   # iadpython's Radau rule degrades beyond this
 CONVERGENCE_ORDERS = (12, 24)  # points per quadrature sub-interval
 SMALL_ANGLE = 1e-3             # degrees; below this, use normal incidence

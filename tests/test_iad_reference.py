@@ -15,6 +15,24 @@ def npts(n, incidence, m=24):
     return m * n_subintervals(n, incidence)
 
 
+def test_memoized_redistribution_is_iadpythons_own():
+    """The reference's memo of the HG redistribution matrices returns what
+    iadpython's function computes, bitwise, and a caller's changes to the
+    returned matrices do not reach the memo."""
+    from iadpython.redistribution import hg_legendre
+
+    for g in (0.0, 0.5, 0.8):
+        s = iad.Sample(a=0.9, b=1.0, g=g, n=N_SLAB, quad_pts=12)
+        s.update_quadrature()
+        want = hg_legendre(s)
+        first = iad.hg_legendre(s)
+        for h in first:
+            h += 1.0
+        for got in (iad.hg_legendre(s), iad.hg_legendre(s)):
+            for a, b in zip(got, want):
+                np.testing.assert_array_equal(a, b)
+
+
 @pytest.mark.parametrize("n, quad_pts", [(1.0, 8), (1.0, 16), (1.0, 24),
                                          (N_SLAB, 8), (N_SLAB, 24), (N_SLAB, 48)])
 @pytest.mark.parametrize("a, b, g", [(0.9, 1.0, 0.0), (0.99, 4.0, 0.8)])
