@@ -36,3 +36,39 @@ def test_programs_are_kept_below_the_share(monkeypatch):
     assert cleared == [1]
     monkeypatch.setattr(_cache, "_map_count", lambda: (0, 0))  # no /proc: nothing to do
     assert not _cache.make_room_for_programs(share=0.0)
+
+
+def test_a_truncated_cache_entry_is_written_whole_again():
+    """A process killed while JAX writes a compiled program leaves a truncated
+    entry; JAX alone would warn and recompile it in every later run.  With the
+    cache vsjax turns on, the next compile writes it whole (renamed into place)."""
+    import glob
+    import uuid
+    import warnings
+
+    folder = jax.config.values.get("jax_compilation_cache_dir")
+    if not folder:
+        pytest.skip("the compilation cache is off in this run (VSJAX_CACHE_DIR)")
+    scale = 1 + uuid.uuid4().int % 10**6 / 10**7  # a program of its own in this cache
+
+    def whole_entry_probe(x):
+        return jnp.cumsum(jnp.sin(x * scale))
+
+    def run():
+        return jax.jit(whole_entry_probe)(jnp.ones(7)).block_until_ready()
+
+    first = run()
+    (entry,) = glob.glob(os.path.join(folder, "jit_whole_entry_probe-*-cache"))
+    size = os.path.getsize(entry)
+    with open(entry, "r+b") as f:
+        f.truncate(size // 3)
+    jax.clear_caches()
+    with pytest.warns(UserWarning, match="persistent compilation cache"):
+        again = run()  # read fails: compiled anew, and now written whole
+    assert os.path.getsize(entry) > size // 3
+    jax.clear_caches()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        third = run()  # read back from the repaired entry
+    assert float(first[-1]) == float(again[-1]) == float(third[-1])
+    assert not glob.glob(entry + ".tmp*")

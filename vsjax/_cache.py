@@ -42,6 +42,7 @@ def enable_compile_cache(path: str | None = None) -> str | None:
     import jax
 
     if jax.config.values.get("jax_compilation_cache_dir"):
+        _write_entries_whole(jax.config.values["jax_compilation_cache_dir"])
         return jax.config.values["jax_compilation_cache_dir"]
     path = default_cache_dir() if path is None else path
     if path is None:
@@ -53,7 +54,56 @@ def enable_compile_cache(path: str | None = None) -> str | None:
     jax.config.update("jax_compilation_cache_dir", path)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_COMPILE_S)
     jax.config.update("jax_compilation_cache_max_size", MAX_BYTES)
+    _write_entries_whole(path)
     return path
+
+
+# NOTE: JAX writes a cache entry in place (`lru_cache.LRUCache.put`, jax
+# 0.10), and writes none where a file of that name exists.  A process killed
+# while writing leaves a truncated entry, and every later run then warns
+# ("Error reading persistent compilation cache entry ... truncated stream")
+# and compiles that program again, for good (measured: a truncated entry
+# stays so over further runs).  vsjax's jobs are meant to be killed and
+# resumed, so its cache writes each entry to a file of its own and renames it
+# into place, and rewrites an entry that a compile found unreadable.
+STRAY_S = 3600.0  # a temporary entry this old is a killed writer's, not a live one
+
+
+def _write_entries_whole(path: str) -> None:
+    """Caches made from now on write their entries whole (see the note above);
+    removes the stray partial entries of killed writers.  JAX's cache class is
+    internal: where it is not as expected, nothing is changed."""
+    import time
+
+    from jax._src import compilation_cache, lru_cache
+
+    base = getattr(compilation_cache, "LRUCache", None)
+    suffix = getattr(lru_cache, "_CACHE_SUFFIX", None)
+    if base is None or suffix is None or not hasattr(base, "put"):
+        return
+    if not getattr(base, "_vsjax_whole", False):
+
+        class WholeEntries(base):
+            _vsjax_whole = True
+
+            def put(self, key: str, value: bytes) -> None:
+                if getattr(self, "eviction_enabled", True) or not key:  # the size-limited cache keeps JAX's own
+                    return super().put(key, value)
+                # JAX puts after a compile, so an entry already there is
+                # unreadable (or another process's copy of the same program)
+                target = self.path / f"{key}{suffix}"
+                partial = target.with_name(f"{target.name}.tmp{os.getpid()}")
+                partial.write_bytes(value)
+                os.replace(partial, target)
+
+        compilation_cache.LRUCache = WholeEntries
+    now = time.time()
+    try:
+        for entry in os.scandir(path):
+            if ".tmp" in entry.name and now - entry.stat().st_mtime > STRAY_S:
+                os.remove(entry.path)
+    except OSError:
+        pass
 
 
 # Each compiled program keeps its machine code in memory maps of its own (about
