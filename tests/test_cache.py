@@ -72,3 +72,14 @@ def test_a_truncated_cache_entry_is_written_whole_again():
         third = run()  # read back from the repaired entry
     assert float(first[-1]) == float(again[-1]) == float(third[-1])
     assert not glob.glob(entry + ".tmp*")
+
+
+def test_stray_partial_entries_of_killed_writers_are_removed(tmp_path):
+    old, fresh, entry = (tmp_path / n for n in ("a-cache.tmp11-1", "b-cache.tmp12-1", "c-cache"))
+    for p in (old, fresh, entry):
+        p.write_bytes(b"x")
+    hours_ago = os.path.getmtime(old) - 2 * _cache.STRAY_S
+    os.utime(old, (hours_ago, hours_ago))
+    os.utime(entry, (hours_ago, hours_ago))
+    _cache._write_entries_whole(str(tmp_path))
+    assert not old.exists() and fresh.exists() and entry.exists()  # a live writer's file and the entries stay

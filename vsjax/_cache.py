@@ -73,6 +73,7 @@ def _write_entries_whole(path: str) -> None:
     """Caches made from now on write their entries whole (see the note above);
     removes the stray partial entries of killed writers.  JAX's cache class is
     internal: where it is not as expected, nothing is changed."""
+    import threading
     import time
 
     from jax._src import compilation_cache, lru_cache
@@ -92,7 +93,7 @@ def _write_entries_whole(path: str) -> None:
                 # JAX puts after a compile, so an entry already there is
                 # unreadable (or another process's copy of the same program)
                 target = self.path / f"{key}{suffix}"
-                partial = target.with_name(f"{target.name}.tmp{os.getpid()}")
+                partial = target.with_name(f"{target.name}.tmp{os.getpid()}-{threading.get_ident()}")
                 partial.write_bytes(value)
                 os.replace(partial, target)
 
