@@ -101,7 +101,7 @@ else:  # integral R and T (with 7 percent noise): no angular walks to compile, 1
     ds = vsjax.make_dataset({"a": 0.2}, [520.0, 560.0, 600.0], incidence_deg=np.asarray(angles), R=R, T=T, n=1.495)
 tiny = SampleSettings(photons=300, steps=300, points=40, degree=3, kappa_nodes=5, kappa_degree=4, validation=8, walkers=16,
                       thin=2, chunk=100, max_steps=200, target_ess=10_000)
-starts = {w: dict(mu=0.1, kappa=0.01, g=0.7, gamma=2.0) for w in (520.0, 600.0)}
+starts = {w: dict(truth) for w in (520.0, 600.0)}
 quick = FitSettings(photons=300, photons_start=300, steps=300, restarts=0)
 fits = [fit_dataset(ds, gamma=2.0, settings=quick, central_starts=1, parallel=p) for p in (1, 2)]
 out = {"fit_equal": [bool(np.array_equal(fits[0][k].values, fits[1][k].values)) for k in ("mu", "kappa", "g", "phi", "evaluations")]}

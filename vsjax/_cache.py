@@ -80,7 +80,7 @@ def _write_entries_whole(path: str) -> None:
 
     base = getattr(compilation_cache, "LRUCache", None)
     suffix = getattr(lru_cache, "_CACHE_SUFFIX", None)
-    if base is None or suffix is None or not hasattr(base, "put"):
+    if base is None or suffix is None:
         return
     if not getattr(base, "_vsjax_whole", False):
 
