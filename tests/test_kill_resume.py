@@ -117,7 +117,8 @@ def test_demo_killed_at_random_moments_resumes_to_the_same_result(data_file, tmp
     out = str(tmp_path / "demo")
     # each kill costs a restart (~4-7 s of the CI budget): twelve fixed
     # windows and a last run took 250 s of one worker in the suite; these
-    # windows 178 s alone, with 5 kills (2026-12-21)
+    # windows 135-178 s alone, with 5 kills (2026-12-21; kills=12 gave 9
+    # kills in 168 s: each further kill costs about 8 s)
     killed = _kill_and_resume(argv, out, kills=8, seed=2)
     assert killed >= 4
     for k, v in _fit_values(os.path.join(out + "_ref", "fit.nc")).items():
