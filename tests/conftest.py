@@ -56,11 +56,11 @@ def _room_for_programs():
     make_room_for_programs(share=0.4, warn=False)
 
 
-# The longest test files first (measured 2026-12-20: the kill-and-resume
-# matrix ~220 s, notebooks 1 and 2 ~80 s, test_fit's Gamma search ~80 s, the
-# sample CLI ~60 s, the README commands ~40 s): started early, they run
+# The longest test files first (measured 2026-12-20/21: the kill-and-resume
+# matrix ~190-230 s, notebooks 1 and 2 ~80-105 s, test_fit's Gamma search ~80 s, the
+# sample CLI ~45-60 s, the README commands ~40 s): started early, they run
 # beside the many short tests instead of leaving one worker alone at the end.
-# Whole files move, so module fixtures are still made once per file.
+# Each file runs on one worker (pyproject's --dist loadfile, in this order).
 _LONG_FIRST = ("test_kill_resume.py", "test_notebooks.py", "test_fit.py", "test_cli_sample.py", "test_readme.py",
                "test_devices.py", "test_peak.py", "test_rough.py")
 

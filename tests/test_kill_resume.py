@@ -1,7 +1,7 @@
 """Reliability of the long jobs: `vsjax demo` (validation, the fit of `vsjax
-fit`, the posterior of `vsjax sample`, the report) killed with SIGKILL at
-random moments, resumed, ends with the results of an uninterrupted run, and no
-result file is ever left truncated; output locations that cannot take the
+fit`, the posterior of `vsjax sample`, the report) and `vsjax fit` killed with
+SIGKILL at random moments, resumed, end with the results of an uninterrupted
+run, and no result file is ever left truncated; output locations that cannot take the
 results are refused before any work."""
 
 import glob
@@ -44,8 +44,8 @@ def _command(argv):
 
 @pytest.fixture
 def compile_once(tmp_path, monkeypatch):
-    # a private compilation cache (vsjax._cache): each restart would otherwise
-    # spend its time compiling, and the kills would all land there
+    # a private compilation cache (vsjax._cache): the reference run fills it,
+    # so the resumed runs load its programs and the kills land in the job
     monkeypatch.setenv("VSJAX_CACHE_DIR", str(tmp_path / "xla"))
 
 
@@ -74,35 +74,36 @@ def _intact(folder):
                 assert f.read().rstrip().endswith("</html>"), path
 
 
-def _kill_and_resume(argv, folder, kills, seed):
-    """The reference run's wall time T and the start-up time t0 (Python, JAX,
-    vsjax imported: `--help`); then runs, the i-th killed with SIGKILL at
-    t0 + U(0, 2) (1 + i / kills) (T - t0) / kills, every file checked after
-    each kill, until one ends by itself: so the kills spread over the whole
-    job, each resumed run going a little further (T is the cold run's; the
-    resumed ones load its programs and take about half as long, but lose the
-    unfinished step at each kill).  Returns the number of kills."""
+def _startup_s() -> float:
+    """A run's start-up time: Python, JAX and vsjax imported (`--help`)."""
     t = time.perf_counter()
     subprocess.run(_command(["--help"]), check=True, capture_output=True)
-    t0 = time.perf_counter() - t
-    t = time.perf_counter()
-    assert subprocess.run(_command(argv + ["--out", folder + "_ref"]), capture_output=True).returncode in DONE
-    T = time.perf_counter() - t
+    return time.perf_counter() - t
+
+
+def _kill_and_resume(argv, out, t0, window, kills, seed, env=None, most=None):
+    """Runs of `argv` with `--out out` until one ends by itself (after `most`
+    kills, the next runs to its end), the i-th killed with SIGKILL at
+    t0 + U(0, 2) (1 + i / kills) window after its start, every file checked
+    after each kill.  Each resumed run goes a little further, and the windows
+    widen with each restart, so a step that cannot resume midway (one
+    wavelength's fit) ends in one of them at last.  Returns the number of kills."""
     rng = np.random.default_rng(seed)
+    env = {**os.environ, **(env or {})}
     for killed in range(4 * kills):
-        p = subprocess.Popen(_command(argv + ["--out", folder]), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        p = subprocess.Popen(_command(argv + ["--out", out]), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)
         try:
-            # windows that widen with each restart: a step that cannot resume
-            # midway (one wavelength's fit) ends in one of them at last
-            _, err = p.communicate(timeout=t0 + float(rng.uniform(0, 2)) * (1 + killed / kills) * max(T - t0, 1.0) / kills)
+            last = most is not None and killed >= most
+            _, err = p.communicate(timeout=None if last else t0 + float(rng.uniform(0, 2)) * (1 + killed / kills) * window)
             assert p.returncode in DONE, err
             return killed
         except subprocess.TimeoutExpired:
             p.send_signal(signal.SIGKILL)
             p.communicate()
-        if os.path.isdir(folder):
+        folder = out if os.path.isdir(out) else os.path.dirname(out)  # a folder of results, or a result file's
+        if os.path.exists(folder):
             _intact(folder)
-    raise AssertionError(f"{4 * kills} resumed runs did not finish the job")
+    raise AssertionError(f"{4 * kills} resumed runs did not finish {argv[0]}")
 
 
 def _fit_values(path):
@@ -110,26 +111,56 @@ def _fit_values(path):
         return {k: f[k].values.copy() for k in ("mu", "kappa", "g", "phi", "done")}
 
 
+# kill points the matrix makes at least (issue 8)
+KILLS = 10
+
+
 @pytest.mark.many_walks
-def test_demo_killed_at_random_moments_resumes_to_the_same_result(data_file, tmp_path, compile_once):
+def test_demo_and_fit_killed_at_random_moments_resume_to_the_same_result(data_file, tmp_path, compile_once):
+    """`vsjax demo` killed run after run until one finishes, then `vsjax fit`
+    of the same data, until the two have made `KILLS` kills: each ends with
+    the results of an uninterrupted demo, bitwise, and no result file is ever
+    left truncated."""
     argv = ["demo", "--data", data_file, *FIT, "--wavelengths", "560", "--sample-wavelengths", "560",
             "--ess", "30", "--max-steps", "300", "--walkers", "8", "--no-modes"]
-    out = str(tmp_path / "demo")
-    # each kill costs a restart (~4-7 s of the CI budget): twelve fixed
-    # windows and a last run took 250 s of one worker in the suite; these
-    # windows 135-178 s alone, with 5 kills (2026-12-21; kills=12 gave 9
-    # kills in 168 s: each further kill costs about 8 s)
-    killed = _kill_and_resume(argv, out, kills=8, seed=2)
-    assert killed >= 4
-    for k, v in _fit_values(os.path.join(out + "_ref", "fit.nc")).items():
+    out, ref = str(tmp_path / "demo"), str(tmp_path / "ref")
+    t0 = _startup_s()
+    t = time.perf_counter()
+    assert subprocess.run(_command(argv + ["--out", ref]), capture_output=True).returncode in DONE
+    T = time.perf_counter() - t  # cold: the resumed runs load its programs and take about a third of it
+    # windows scaled on the cold run: inside the suite, with the other
+    # worker busy, these gave 2 kills where alone they give 5-7
+    killed = _kill_and_resume(argv, out, t0, (T - t0) / 12, kills=12, seed=2)
+    assert killed >= 2
+    want = _fit_values(os.path.join(ref, "fit.nc"))
+    for k, v in want.items():
         np.testing.assert_array_equal(_fit_values(os.path.join(out, "fit.nc"))[k], v)
-    ref, got = (json.load(open(os.path.join(d, "summary.json")))["wavelengths"] for d in (out + "_ref", out))
-    for e_ref, e in zip(ref, got):
+    got, expected = (json.load(open(os.path.join(d, "summary.json")))["wavelengths"] for d in (out, ref))
+    for e, e_ref in zip(got, expected):
         for k in ("mu", "kappa", "g", "mean_cosine"):
             assert e[k]["median"] == e_ref[k]["median"] and e[k]["q95"] == e_ref[k]["q95"], k
         assert e["steps"] == e_ref["steps"]
     _intact(out)
     assert os.path.exists(os.path.join(out, "report.html"))
+    # then `vsjax fit` of the same data: its programs are the demo's, from the
+    # cache (the same two CPU devices), so a run takes seconds; each killed
+    # at 0.2-0.9 of an uninterrupted run's time F, in fresh folders until the
+    # matrix has its kills
+    fit = ["fit", data_file, *FIT]
+    env = {"JAX_NUM_CPU_DEVICES": "2"}
+    t = time.perf_counter()
+    assert subprocess.run(_command(fit + ["--out", str(tmp_path / "fit_ref.nc")]), capture_output=True, env={**os.environ, **env}).returncode == 0
+    F = time.perf_counter() - t
+    for k, v in want.items():
+        np.testing.assert_array_equal(_fit_values(str(tmp_path / "fit_ref.nc"))[k], v)
+    for n in range(KILLS):
+        fit_out = str(tmp_path / f"fit{n}" / "fit.nc")
+        killed += _kill_and_resume(fit, fit_out, 0.2 * F, 0.35 * F, kills=4 * KILLS, seed=3 + n, env=env, most=max(KILLS - killed, 2))
+        for k, v in want.items():
+            np.testing.assert_array_equal(_fit_values(fit_out)[k], v)
+        if killed >= KILLS:
+            break
+    assert killed >= KILLS
 
 
 def test_unwritable_or_full_output_is_refused_before_any_work(data_file, tmp_path, capsys, monkeypatch):
