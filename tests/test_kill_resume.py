@@ -128,10 +128,10 @@ def test_demo_and_fit_killed_at_random_moments_resume_to_the_same_result(data_fi
     t = time.perf_counter()
     assert subprocess.run(_command(argv + ["--out", ref]), capture_output=True).returncode in DONE
     T = time.perf_counter() - t  # cold: the resumed runs load its programs and take about a third of it
-    # windows scaled on the cold run: inside the suite, with the other
-    # worker busy, these gave 2 kills where alone they give 5-7
-    killed = _kill_and_resume(argv, out, t0, (T - t0) / 12, kills=12, seed=2)
-    assert killed >= 2
+    # windows scaled on the cold run: alone 9-10 kills; inside the suite, the
+    # other worker busy, 2-6 (the cold run stretches more than the warm ones)
+    demo_kills = _kill_and_resume(argv, out, t0, (T - t0) / 12, kills=12, seed=2)
+    assert demo_kills >= 2
     want = _fit_values(os.path.join(ref, "fit.nc"))
     for k, v in want.items():
         np.testing.assert_array_equal(_fit_values(os.path.join(out, "fit.nc"))[k], v)
@@ -146,21 +146,23 @@ def test_demo_and_fit_killed_at_random_moments_resume_to_the_same_result(data_fi
     # cache (the same two CPU devices), so a run takes seconds; each killed
     # at 0.2-0.9 of an uninterrupted run's time F, in fresh folders until the
     # matrix has its kills
-    fit = ["fit", data_file, *FIT]
+    fit, fit_ref = ["fit", data_file, *FIT], str(tmp_path / "fit_ref.nc")
     env = {"JAX_NUM_CPU_DEVICES": "2"}
     t = time.perf_counter()
-    assert subprocess.run(_command(fit + ["--out", str(tmp_path / "fit_ref.nc")]), capture_output=True, env={**os.environ, **env}).returncode == 0
+    assert subprocess.run(_command(fit + ["--out", fit_ref]), capture_output=True, env={**os.environ, **env}).returncode == 0
     F = time.perf_counter() - t
     for k, v in want.items():
-        np.testing.assert_array_equal(_fit_values(str(tmp_path / "fit_ref.nc"))[k], v)
+        np.testing.assert_array_equal(_fit_values(fit_ref)[k], v)
+    fit_kills = 0
     for n in range(KILLS):
         fit_out = str(tmp_path / f"fit{n}" / "fit.nc")
-        killed += _kill_and_resume(fit, fit_out, 0.2 * F, 0.35 * F, kills=4 * KILLS, seed=3 + n, env=env, most=max(KILLS - killed, 2))
+        fit_kills += _kill_and_resume(fit, fit_out, 0.2 * F, 0.35 * F, kills=4 * KILLS, seed=3 + n, env=env,
+                                      most=max(KILLS - demo_kills - fit_kills, 2))
         for k, v in want.items():
             np.testing.assert_array_equal(_fit_values(fit_out)[k], v)
-        if killed >= KILLS:
+        if demo_kills + fit_kills >= KILLS and fit_kills >= 2:
             break
-    assert killed >= KILLS
+    assert demo_kills + fit_kills >= KILLS and fit_kills >= 2, (demo_kills, fit_kills)
 
 
 def test_unwritable_or_full_output_is_refused_before_any_work(data_file, tmp_path, capsys, monkeypatch):
