@@ -172,6 +172,21 @@ def test_tail_lanes_from_the_environment(monkeypatch):
             Walk()
 
 
+def test_lanes_default_by_backend_and_environment(monkeypatch):
+    """`Walk.lanes` defaults to the CPU's count here, `VSJAX_LANES` overrides it;
+    a bad value names the variable."""
+    from vsjax._walk import LANES_CPU, LANES_ENV, lanes_default
+
+    monkeypatch.delenv(LANES_ENV, raising=False)
+    assert jax.default_backend() == "cpu" and lanes_default() == LANES_CPU == Walk().lanes
+    monkeypatch.setenv(LANES_ENV, "300")
+    assert lanes_default() == 300 == Walk().lanes
+    for bad in ("0", "-3", "many"):
+        monkeypatch.setenv(LANES_ENV, bad)
+        with pytest.raises(ValueError, match=LANES_ENV):
+            Walk()
+
+
 def test_batch_equals_loop():
     """The vectorised batch gives the same numbers as one call per case."""
     cases = [dict(thickness=1.55, n=1.495, mu=0.155, kappa=0.001, g=0.75, incidence=a) for a in (0.0, 45.0)]

@@ -30,7 +30,7 @@ from ._cache import make_room_for_programs
 from ._interface import Smooth
 from ._phase import AbstractPhase, GeneralizedHG, HenyeyGreenstein
 from ._slab import check_count, check_range
-from ._walk import BACK, FRONT, INSIDE, LOST, MEASURED_BACK, MEASURED_FRONT, AngularGrid, Walk, WalkTally, tail_lanes_from_env, walk
+from ._walk import BACK, FRONT, INSIDE, LOST, MEASURED_BACK, MEASURED_FRONT, AngularGrid, Walk, WalkTally, lanes_default, tail_lanes_from_env, walk
 
 SCALARS = ("R", "T", "R_specular", "T_direct", "A", "residual")
 
@@ -223,7 +223,7 @@ def _walk_config(photons, steps, lanes, grid, incidence, precision, front, back,
     if auto and devices > 1:
         raise ValueError(f"steps = 'auto' continues walks on one device; devices = {devices} needs a number of steps")
     return Walk(
-        n_photons=photons, n_steps=AUTO_MAX_STEPS if auto else steps, lanes=lanes, grid=grid,
+        n_photons=photons, n_steps=AUTO_MAX_STEPS if auto else steps, lanes=lanes_default() if lanes is None else lanes, grid=grid,
         track_azimuth=grid is not None and bool(np.any(np.asarray(incidence) > 0)),
         precision=precision, front=front, back=back, devices=devices, keep_capped=auto,
         tail_lanes=tail_lanes_from_env() if tail_lanes is None else tail_lanes,
@@ -260,7 +260,7 @@ def forward(
     seed: int = 0,
     precision: str = "float64",
     grid: AngularGrid | None = None,
-    lanes: int = 16384,
+    lanes: int | None = None,
     front=Smooth(),
     back=Smooth(),
     stream: int | None = None,
@@ -313,7 +313,7 @@ def forward_batch(
     seed: int = 0,
     precision: str = "float64",
     grid: AngularGrid | None = None,
-    lanes: int = 16384,
+    lanes: int | None = None,
     front=Smooth(),
     back=Smooth(),
     streams: list[int] | None = None,

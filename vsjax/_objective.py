@@ -60,7 +60,7 @@ from ._instrument import Goniometer
 from ._interface import AbstractFace, Smooth
 from ._phase import GeneralizedHG, HenyeyGreenstein
 from ._slab import check_count, check_range
-from ._walk import BACK, FRONT, MEASURED_BACK, MEASURED_FRONT, Walk, WalkTally, walk
+from ._walk import BACK, FRONT, MEASURED_BACK, MEASURED_FRONT, Walk, WalkTally, lanes_default, walk
 
 # the paper's angles and weights: w(45) = 1/2 (less accurate), 1 otherwise
 PAPER_ANGLES = (10.0, 20.0, 30.0, 45.0)
@@ -381,7 +381,7 @@ def build_scene(
     steps: int = 2000,
     seed: int = 0,
     precision: str = "float32",
-    lanes: int = 16384,
+    lanes: int | None = None,
     front: AbstractFace = Smooth(),
     back: AbstractFace = Smooth(),
     shape_plate: str | None = None,
@@ -392,7 +392,8 @@ def build_scene(
     data have values; `weights` per angle, default the paper's w(45) = 1/2).
     `shape_plate`: that plate's normal-incidence BTDF shape joins the fit
     (`Shape`), each ring with weight `shape_weight`.  `devices`: the walks'
-    photons shared out across that many JAX devices (`_devices.py`)."""
+    photons shared out across that many JAX devices (`_devices.py`).  `lanes`:
+    photons walked side by side (None: `Walk`'s default, `lanes_default`)."""
     from ._cache import make_room_for_programs
     from ._dataset import host_index
 
@@ -461,8 +462,9 @@ def build_scene(
     if not labels:
         raise ValueError(f"wavelength {wl:g} nm: no plate and angle has both R and T data")
     grid = gon.grid() if source == "goniometer" else None
+    lanes = lanes_default() if lanes is None else int(lanes)
     config = Walk(
-        n_photons=int(photons), n_steps=int(steps), lanes=int(lanes), grid=grid,
+        n_photons=int(photons), n_steps=int(steps), lanes=lanes, grid=grid,
         track_azimuth=grid is not None and any(a > 0 for _, a in labels),
         precision=precision, front=front, back=back, devices=devices,
     )
@@ -475,7 +477,7 @@ def build_scene(
             raise ValueError(f"shape_plate = {shape_plate!r}: {why}")
         A, delta, f_E, rel_rings = normal_btdf_rings(ds, shape_plate, wl, gon)
         shape = Shape(
-            config=Walk(n_photons=SHAPE_PHOTONS * int(photons), n_steps=int(steps), lanes=int(lanes), grid=gon.grid(), track_azimuth=False,
+            config=Walk(n_photons=SHAPE_PHOTONS * int(photons), n_steps=int(steps), lanes=lanes, grid=gon.grid(), track_azimuth=False,
                         precision=precision, front=front, back=back, devices=devices),
             thickness=f64(float(ds["thickness_mm"].sel(plate=shape_plate))), ring_weights=f64(A), delta=f64(delta),
             f_E=f64(f_E), rel=f64(rel_rings), weight=float(shape_weight), plate=str(shape_plate),

@@ -119,6 +119,29 @@ def tail_lanes_from_env() -> int:
     return int(value)
 
 
+# photons walked side by side (`Walk.lanes`) where nothing says otherwise.  On
+# a CPU the lanes' state should fit in a core's cache: measured (the bundled
+# PMMA's 12 rough-faced configurations, float32, 2 cores, 2026-12-21) three
+# points of 2e4 photons took 8.0 s with 2048 lanes against 10.9 s with 16384
+# (1e4 photons 4.8 s against 7.2 s), 1024 and 4096 lanes were slower than 2048,
+# and the programs compiled faster (one phase fewer).  A GPU needs many lanes
+# in flight.  The counts are the same for any lane count.
+LANES_CPU = 2048
+LANES_ACCELERATOR = 16384
+LANES_ENV = "VSJAX_LANES"
+
+
+def lanes_default() -> int:
+    """`Walk.lanes`'s default: the environment's `VSJAX_LANES` (a count >= 1),
+    else `LANES_CPU` on the CPU and `LANES_ACCELERATOR` on a GPU or TPU."""
+    value = os.environ.get(LANES_ENV, "").strip()
+    if value:
+        if not value.isdigit() or int(value) < 1:
+            raise ValueError(f"{LANES_ENV} = {value!r} must be a count of lanes >= 1")
+        return int(value)
+    return LANES_CPU if jax.default_backend() == "cpu" else LANES_ACCELERATOR
+
+
 def tail_lanes_once() -> int | None:
     """For a program walked once (a process that walks one case and exits): no
     tail phases (0), unless `VSJAX_TAIL_LANES` is set (None: `Walk`'s default)."""
@@ -155,7 +178,7 @@ class Walk(eqx.Module):
 
     n_photons: int = 100_000
     n_steps: int = 2000
-    lanes: int = 16384
+    lanes: int = dataclasses.field(default_factory=lanes_default)
     block: int = 8
     grid: AngularGrid | None = None
     track_azimuth: bool = False
@@ -196,7 +219,7 @@ Walk.__init__.__doc__ = """**Arguments:**
 - `n_steps`: the most steps (interactions or face hits) one photon may take
   after its forced first collision; what is still inside then is the `residual`.
 - `lanes`: photons processed side by side (memory scales with this, not with
-  `n_photons`).
+  `n_photons`); default `lanes_default()`.
 - `block`: steps between refills of finished lanes.
 - `grid`: exit-direction bins for BRDF/BTDF tallies, or None for integrals only.
 - `track_azimuth`: follow the azimuth (needed for angular tallies at oblique
