@@ -125,7 +125,8 @@ def tail_lanes_from_env() -> int:
 # points of 2e4 photons took 8.0 s with 2048 lanes against 10.9 s with 16384
 # (1e4 photons 4.8 s against 7.2 s), 1024 and 4096 lanes were slower than 2048,
 # and the programs compiled faster (one phase fewer).  A GPU needs many lanes
-# in flight.  The counts are the same for any lane count.
+# in flight.  The counts are the same for any lane count; float sums (the
+# angular tallies) add in another order, so they round differently (~1e-6).
 LANES_CPU = 2048
 LANES_ACCELERATOR = 16384
 LANES_ENV = "VSJAX_LANES"
