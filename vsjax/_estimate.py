@@ -332,7 +332,8 @@ def forward_batch(
     `fold_in(key, streams[i])` (cases that stand for separate measurements get
     independent MC errors; a shared error would look like a parameter change).
     `tail_lanes`: `Walk.tail_lanes` (None: its default; 0 compiles faster and
-    walks slower, for a call made once).
+    walks slower, for a call made once).  `lanes`: photons walked side by side
+    (None: `Walk`'s default, `lanes_default`; the counts do not depend on it).
 
     **Returns:** one `Estimate` per case, in order.
     """
