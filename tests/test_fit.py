@@ -21,7 +21,11 @@ import pytest
 import xarray as xr
 
 import vsjax
-from vsjax._fit import SIGNIFICANCE, FitSettings, _significantly_better, evaluate, fit_chi2, fit_wavelength, nelder_mead
+from vsjax import _fit
+from vsjax._fit import (
+    SIGNIFICANCE, FitSettings, Walked, _linearized, _profiled_points, _significantly_better, evaluate, fit_chi2, fit_wavelength,
+    nelder_mead,
+)
 from vsjax._objective import (
     SHAPE_PHOTONS, SHAPE_STREAM, build_scene, goniometer_for, model_values, normal_btdf_rings, phi_at_kappa, profile_kappa,
     scene_tally, shape_residuals, shape_rings,
@@ -309,6 +313,8 @@ def test_anchored_fit_holds_the_neighbours_g_and_follows_mu(sphere_data):
     fit = fit_wavelength(scene, 1.5, start, settings, anchored=True)
     plain = fit_wavelength(scene, 1.5, start, settings, warm=True)
     assert fit.g == pytest.approx(TRUTH["g"], abs=1e-12) and fit.status == "converged", fit.stages
+    # the free descent starts at the held one's optimum, whose two points it does not walk again
+    assert fit.stages[1]["step"] == "g free" and fit.stages[1]["evaluations"] % 3 == 1, fit.stages
     assert abs(plain.g - TRUTH["g"]) > 1e-4, plain.stages
     mu_580 = TRUTH["mu"] * 580.0 / 560.0
     # sigma of log mu at fixed g, kappa free: the Fisher matrix of (log mu, log kappa)
@@ -321,6 +327,25 @@ def test_anchored_fit_holds_the_neighbours_g_and_follows_mu(sphere_data):
     sigma = math.sqrt(np.linalg.inv(J.T @ (J / eps[:, None] ** 2))[0, 0])
     assert abs(math.log(fit.mu / mu_580)) < 4 * sigma, (fit.mu, mu_580, sigma)
     assert abs(math.log(fit.mu / start["mu"])) > 4 * sigma  # the start was not within reach already
+
+
+def test_the_jacobian_at_a_walked_point_takes_its_walks_bit_for_bit(sphere_data, monkeypatch):
+    """`_linearized` at a point a descent walked (with the BTDF shape's walks
+    beside the integrals') takes the centre's tally and kappa from `Walked`
+    (eight walks instead of nine): the same values and Jacobians, bit for
+    bit, as walking the centre again."""
+    scene = build_scene(sphere_data, 560.0, photons=2000, steps=400, gamma_fixed_hg=True, shape_plate="a")
+    theta = np.array([math.log(0.11), math.atanh(0.68)])
+    walked = Walked()
+    _profiled_points(scene, 1.5, 2000, theta[None], walked)
+    assert list(walked) == [Walked.key(2000, theta)]
+    points, walks_at = [], _fit.walks_at
+    monkeypatch.setattr(_fit, "walks_at", lambda s, gm, thetas, *a, **k: points.append(len(thetas)) or walks_at(s, gm, thetas, *a, **k))
+    fresh, looked_up = _linearized(scene, 1.5, 2000, theta), _linearized(scene, 1.5, 2000, theta, walked=walked)
+    assert points == [9, 8]
+    assert fresh[0] == looked_up[0]
+    for a, b in zip((*fresh[1], *fresh[2]), (*looked_up[1], *looked_up[2])):
+        np.testing.assert_array_equal(a, b)
 
 
 @pytest.mark.skipif(os.environ.get("VSJAX_SLOW") != "1", reason="31 s: run with VSJAX_SLOW=1 (the CI budget; the README "

@@ -325,10 +325,30 @@ def fit_chi2(scene: Scene, fit: "PointFit", photons: int, streams=(None,)) -> tu
     return [float(c) for c in chi2], 2 * len(scene.labels) + (0 if scene.shape is None else int(scene.shape.f_E.size))
 
 
-def _profiled_points(scene, gamma, photons, thetas):
+class Walked(dict):
+    """The profiled walks a fit has run, by (photons, theta): a fit comes back
+    to points it walked (a held-g descent's optimum starts the free one; the
+    Jacobian is taken at a descent's optimum), and the same key, photons and
+    point give the same counts, so they are looked up instead of walked again.
+    One per fit: the scene and Gamma are fixed."""
+
+    @staticmethod
+    def key(photons, theta):
+        return int(photons), np.asarray(theta, float).tobytes()
+
+
+def _profiled_points(scene, gamma, photons, thetas, walked: Walked | None = None):
     """Residual vectors, Phi and the residuals' standard deviations at several
-    (log mu, atanh g), kappa profiled."""
-    _, _, r, sigma = walks_at(scene, gamma, thetas, photons)
+    (log mu, atanh g), kappa profiled; points found in `walked` are not walked
+    again, the new ones are added to it."""
+    thetas = np.atleast_2d(np.asarray(thetas, float))
+    walked = Walked() if walked is None else walked
+    new = [t for t in thetas if Walked.key(photons, t) not in walked]
+    if new:
+        out = walks_at(scene, gamma, new, photons)
+        for k, t in enumerate(new):
+            walked[Walked.key(photons, t)] = jax.tree_util.tree_map(lambda x: x[k], out)
+    _, _, r, sigma = zip(*(walked[Walked.key(photons, t)] for t in thetas))
     r = np.asarray(r, float)
     return r, np.sum(r * r, axis=1), np.asarray(sigma, float)
 
@@ -362,21 +382,30 @@ def _jacobians(scene, tallies, kappa):
     return centre, jacobian(v[:4]), jacobian(v[4:])
 
 
-def _linearized(scene, gamma, photons, theta, kappa=None):
+def _linearized(scene, gamma, photons, theta, kappa=None, walked: Walked | None = None):
     """At theta = (log mu, atanh g): kappa (profiled from the walks there, or the
     given one), (R, T, R_stderr, T_stderr), and two independent estimates of
     the Jacobian (2C, 3) of R/R_E, T/T_E in (log mu, logit kappa, atanh g) at
     that kappa: central differences of `UNCERTAINTY_STEP` from half the photons
     each, with two different keys (so the four side walks cost two full ones),
     and exact differences in kappa.  No shape walks: the Jacobian is the
-    integrals'."""
+    integrals'.  With kappa profiled, the centre's walks are taken from
+    `walked` where a descent ran them (their tally does not depend on the
+    shape walks beside it)."""
     h = UNCERTAINTY_STEP
-    sides = np.asarray(theta, float)[None, :] + h * np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])
-    thetas = np.concatenate([np.asarray(theta, float)[None, :], sides, sides])
+    theta = np.asarray(theta, float)
+    sides = theta[None, :] + h * np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])
+    thetas = np.concatenate([theta[None, :], sides, sides])
     keys = [scene.key] * 5 + [jax.random.fold_in(scene.key, 1)] * 4
     counts = [photons] + [max(photons // 2, 1)] * 8
-    # the sides' own kappas are not used: their values are taken at the centre's
-    tallies, kappas, _, _ = walks_at(scene, gamma, thetas, counts, keys=keys, kappa=kappa, shape=False)
+    known = walked.get(Walked.key(photons, theta)) if kappa is None and walked is not None else None
+    if known is None:
+        # the sides' own kappas are not used: their values are taken at the centre's
+        tallies, kappas, _, _ = walks_at(scene, gamma, thetas, counts, keys=keys, kappa=kappa, shape=False)
+    else:
+        side, _, _, _ = walks_at(scene, gamma, thetas[1:], counts[1:], keys=keys[1:], shape=False)
+        tallies = jax.tree_util.tree_map(lambda c, x: jnp.concatenate([c[None], x]), known[0], side)
+        kappas = known[1][None]
     centre, Ja, Jb = _jacobians(scene, tallies, kappas[0])
     return float(kappas[0]), tuple(np.asarray(x, float) for x in centre), (np.asarray(Ja, float), np.asarray(Jb, float))
 
@@ -391,7 +420,7 @@ class _Descent(NamedTuple):
     fit: tuple
 
 
-def _gauss_newton(scene, gamma, photons, theta, settings, max_iterations=10, hold_g=False) -> _Descent:
+def _gauss_newton(scene, gamma, photons, theta, settings, max_iterations=10, hold_g=False, walked=None) -> _Descent:
     """Gauss-Newton on the residual vector over (log mu, atanh g), kappa
     profiled, with a secant Jacobian from forward differences of `FD_STEP`
     recomputed at every iterate.
@@ -419,9 +448,10 @@ def _gauss_newton(scene, gamma, photons, theta, settings, max_iterations=10, hol
     dirs = np.eye(2)[:1] if hold_g else np.eye(2)
     for _ in range(max_iterations):
         pts = np.concatenate([theta[None, :], theta + FD_STEP * dirs])
-        r, f, sigma = _profiled_points(scene, gamma, photons, pts)
+        known = sum(Walked.key(photons, p) in walked for p in pts) if walked is not None else 0
+        r, f, sigma = _profiled_points(scene, gamma, photons, pts, walked)
         f0 = float(f[0])
-        evaluations += len(pts)
+        evaluations += len(pts) - known
         # at the noise floor the iterates wander in the jitter: keep the best
         # point seen and stop once two iterations in a row have not improved it
         if f0 < best[0] * (1 - settings.rtol):
@@ -475,7 +505,7 @@ def _significantly_better(scene, held, free) -> bool:
 _VALLEY_OFFSETS = np.array([[-0.75, -0.5, -0.25], [0.25, 0.5, 0.75]])
 
 
-def _along_valley(scene, gamma, photons, theta, f0, J, Rs, Ts, kappa):
+def _along_valley(scene, gamma, photons, theta, f0, J, Rs, Ts, kappa, walked=None):
     """A move along the direction the data pin least, or None.
 
     NOTE: along that direction a secant step of FD_STEP moves the residuals by
@@ -493,14 +523,14 @@ def _along_valley(scene, gamma, photons, theta, f0, J, Rs, Ts, kappa):
         return None, 0
     d = d / np.linalg.norm(d)
     lo, hi = _VALLEY_OFFSETS
-    f_lo_hi = _profiled_points(scene, gamma, photons, theta + np.concatenate([lo, hi])[:, None] * d)[1]
+    f_lo_hi = _profiled_points(scene, gamma, photons, theta + np.concatenate([lo, hi])[:, None] * d, walked)[1]
     t = np.concatenate([lo, [0.0], hi])
     a, b, _ = np.polyfit(t, np.concatenate([f_lo_hi[:3], [f0], f_lo_hi[3:]]), 2)
     if not a > 0:
         return None, 6
     tv = float(np.clip(-b / (2 * a), t[0], t[-1]))
     pts = theta + np.array([tv - 0.05, tv, tv + 0.05])[:, None] * d
-    fv = _profiled_points(scene, gamma, photons, pts)[1]
+    fv = _profiled_points(scene, gamma, photons, pts, walked)[1]
     i = int(np.argmin(fv))
     return (pts[i] if fv[i] < f0 else None), 9
 
@@ -557,13 +587,13 @@ def fit_wavelength(
     start = {**DEFAULT_START, **(start or {})}
     m = settings.method
     theta = _to_theta(start["mu"], start["kappa"], start["g"], m)
-    stages, evaluations = [], 0
+    stages, evaluations, walked = [], 0, Walked()
     if m == "gauss-newton":
         held = False
         if anchored:
             # g held, then let go; the second kept only if significantly better
-            fits = [_gauss_newton(scene, gamma, settings.photons, theta, settings, hold_g=True)]
-            fits.append(_gauss_newton(scene, gamma, settings.photons, fits[0].theta, settings))
+            fits = [_gauss_newton(scene, gamma, settings.photons, theta, settings, hold_g=True, walked=walked)]
+            fits.append(_gauss_newton(scene, gamma, settings.photons, fits[0].theta, settings, walked=walked))
             held = not _significantly_better(scene, fits[0].fit, fits[1].fit)
             for k, d in enumerate(fits):
                 evaluations += d.evaluations
@@ -572,7 +602,7 @@ def fit_wavelength(
             theta, f, _, ok, _ = fits[0 if held else 1]
         else:
             for photons in (settings.photons,) if warm else (settings.photons_start, settings.photons):
-                theta, f, ev, ok, _ = _gauss_newton(scene, gamma, photons, theta, settings)
+                theta, f, ev, ok, _ = _gauss_newton(scene, gamma, photons, theta, settings, walked=walked)
                 evaluations += ev
                 stages.append(dict(photons=photons, phi=f, evaluations=ev, ok=ok))
         status = "converged" if ok else "max_iterations"
@@ -581,17 +611,23 @@ def fit_wavelength(
     # the final values and the Jacobian at the optimum (kappa profiled for the
     # 2-D methods, the simplex's kappa for the 3-D one)
     mu, kappa, g = (None if v is None else float(v) for v in _params(jnp.asarray(theta), m))
-    theta2 = np.array([math.log(mu), math.atanh(g)])
-    kappa, (R, T, Rs, Ts), J = _linearized(scene, gamma, settings.photons, theta2, kappa)
-    evaluations += 5
+    # the 2-D methods' point as it was walked (a round trip through mu and g
+    # moves it by an ulp), unless g was clipped
+    theta2 = theta if m != "nelder-mead" and abs(g) < G_MAX else np.array([math.log(mu), math.atanh(g)])
+
+    def linearized(theta):  # five walks' cost, four where the centre was walked
+        nonlocal evaluations
+        evaluations += 5 - (kappa is None and Walked.key(settings.photons, theta) in walked)
+        return _linearized(scene, gamma, settings.photons, theta, kappa, walked)
+
+    kappa, (R, T, Rs, Ts), J = linearized(theta2)
     if m == "gauss-newton" and not held:
-        moved, ev = _along_valley(scene, gamma, settings.photons, theta2, f, J, Rs, Ts, kappa)
+        moved, ev = _along_valley(scene, gamma, settings.photons, theta2, f, J, Rs, Ts, kappa, walked)
         evaluations += ev
         stages.append(dict(photons=settings.photons, step="valley", evaluations=ev, moved=moved is not None))
         if moved is not None:
-            theta2 = moved
-            kappa, (R, T, Rs, Ts), J = _linearized(scene, gamma, settings.photons, theta2)
-            evaluations += 5
+            theta2, kappa = moved, None
+            kappa, (R, T, Rs, Ts), J = linearized(theta2)
     f, r = (np.asarray(x, float) for x in (phi(scene, R, T), residuals(scene, R, T)))
     values = (kappa, R, T, Rs, Ts, float(f), r)
     return _finish(scene, gamma, theta2, values, J, status, evaluations, stages, t0)
