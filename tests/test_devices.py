@@ -1,5 +1,5 @@
 """Photons shared out across JAX devices (`_devices.py`): the same counts as
-one device, bitwise; angular tallies equal to rounding; a clear error for a
+one device, bitwise, angular tallies too (added as integers); a clear error for a
 device count JAX does not have."""
 
 import json
@@ -43,6 +43,10 @@ scenes = [build_scene(ds, 560.0, photons=400, steps=200, source="goniometer", de
 a, b = (evaluate(s, 0.155, None, 0.75, 1.5, 400) for s in scenes)
 out["scene_R_equal"] = bool(np.array_equal(a[1], b[1])) and bool(np.array_equal(a[2], b[2]))
 out["scene_kappa_equal"] = a[0] == b[0]
+# float32 with rough faces (the general step): bit for bit, angular sums too
+rough = vsjax.Rough(vsjax.Beckmann(0.1))
+one, two = (vsjax.forward(**dict(kw, photons=200_000), precision="float32", front=rough, back=rough, devices=d) for d in (1, 2))
+out["rough_float32_equal"] = bool(np.array_equal(np.asarray(one.btdf), np.asarray(two.btdf))) and float(one.R) == float(two.R)
 try:
     vsjax.forward(1.0, 1.5, 0.1, 0.0, 0.5, photons=100, steps=10, devices=3)
     out["three"] = "accepted"
@@ -61,8 +65,9 @@ def test_two_devices_give_the_counts_of_one():
     assert done.returncode == 0, done.stderr[-3000:]
     out = json.loads(done.stdout.strip().splitlines()[-1])
     assert all(out["forward_equal"].values()), out["forward_equal"]
-    assert out["brdf_rel_diff"] < 1e-12  # float64 sums in another order
+    assert out["brdf_rel_diff"] == 0.0  # the angular sums are added as integers
     assert out["scene_R_equal"] and out["scene_kappa_equal"]
+    assert out["rough_float32_equal"]
     assert out["three"].startswith("devices = 3 must be an integer within [1, 2]"), out["three"]
 
 

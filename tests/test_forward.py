@@ -130,16 +130,17 @@ def test_beer_lambert_without_interfaces(incidence):
 
 
 def test_same_seed_bitwise_and_lanes_do_not_matter():
-    """The same seed gives bitwise-equal counts, whatever the lane width or the
-    tail phases (each photon's walk depends only on its index); the angular
-    sums, added in another order, agree to rounding; another seed gives other
+    """The same seed gives bitwise-equal tallies, whatever the lane width or
+    the tail phases (each photon's walk depends only on its index, and the
+    angular sums of (1 - kappa)^m are added as integers, `_walk.FIXED_BITS`,
+    so their order does not matter even in float32); another seed gives other
     counts."""
     args = (jnp.asarray(10.0), jnp.asarray(1.495), jnp.asarray(0.9), vsjax.HenyeyGreenstein(jnp.asarray(0.75)))
     grid = vsjax.AngularGrid(theta_edges=(0.0, 30.0, 60.0, 90.0), phi_edges=(0.0, 180.0))
 
     def run(lanes, seed, tail_lanes):
-        config = Walk(n_photons=5000, n_steps=STEPS, lanes=lanes, grid=grid, tail_lanes=tail_lanes)
-        return eqx.filter_jit(walk)(config, *args, jax.random.key(seed), jnp.asarray(0.0))
+        config = Walk(n_photons=5000, n_steps=STEPS, lanes=lanes, grid=grid, tail_lanes=tail_lanes, precision="float32")
+        return eqx.filter_jit(walk)(config, *args, jax.random.key(seed), jnp.asarray(0.01))
 
     # each tail phase is one more copy of the step to compile: two narrowings
     # (4096 -> 1024 -> 256 lanes) test the gathering as well as three would
@@ -152,7 +153,10 @@ def test_same_seed_bitwise_and_lanes_do_not_matter():
     np.testing.assert_array_equal(np.asarray(e.counts), np.asarray(c.counts))
     assert float(a.steps) == float(c.steps)
     assert float(a.steps) == float(e.steps)
-    np.testing.assert_allclose(np.asarray(e.angular), np.asarray(a.angular), rtol=1e-12)
+    for x in (a, c):
+        np.testing.assert_array_equal(np.asarray(e.angular), np.asarray(x.angular))
+        np.testing.assert_array_equal(np.asarray(e.angular_sq), np.asarray(x.angular_sq))
+    assert e.angular.dtype == jnp.float32 and 0 < float(e.angular.sum()) < 5000  # weights below 1: kappa > 0
     with pytest.raises(ValueError, match="tail_lanes"):
         Walk(tail_lanes=-1)
 

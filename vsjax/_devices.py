@@ -3,10 +3,17 @@
 Why it is exact: photon i's random numbers depend only on (key, i)
 (`_rng.py`), and a walk's tallies are integer counts by ending and number of
 interactions.  D devices that each follow a contiguous share of the photon
-indices and add their counts reproduce the one-device walk bit for bit; the
-angular sums and the step total (floats, added in another order) agree to
-rounding.  The same code runs on forced host devices (tests), several GPUs, or
-the devices of several hosts after `jax.distributed.initialize()`.
+indices and add their counts reproduce the one-device walk bit for bit, and
+so do the angular sums and the step total, which are added as integers too
+(`_walk.FIXED_BITS`) and turned into floats only after the devices' sum.
+Measured exceptions (2 forced host devices): with both faces smooth in
+float32, about one photon in 1e5 ends differently (XLA compiles the devices'
+program with other rounding of the smooth step; the same photons in two
+chunks on one device end as in one walk); and a fit's profiled kappa and
+residuals, computed in the same program as the walks, round differently
+(float32: kappa by up to 1e-4 relative), though the tallies are equal.  The
+same code runs on forced host devices (tests), several GPUs, or the devices
+of several hosts after `jax.distributed.initialize()`.
 """
 
 import dataclasses
@@ -43,7 +50,7 @@ def device_mesh(count: int) -> Mesh:
 
 def walk_on_devices(config, tau, n, nu_in, phase, key, kappa, photons=None, measured=None, first=0):
     """`walk` with its photons shared out across `config.devices` devices."""
-    from ._walk import WalkTally, walk
+    from ._walk import WalkTally, float_sums, walk_exact
 
     D = config.devices
     mesh = device_mesh(D)
@@ -55,7 +62,7 @@ def walk_on_devices(config, tau, n, nu_in, phase, key, kappa, photons=None, meas
     def share(index):
         start = index[0] * chunk
         count = jnp.clip(total - start, 0, chunk)
-        t = walk(local, tau, n, nu_in, phase, key, kappa, count, measured, first + start)
+        t = walk_exact(local, tau, n, nu_in, phase, key, kappa, count, measured, first + start)
         add = lambda x: None if x is None else lax.psum(x, AXIS)
         return WalkTally(add(t.counts), add(t.angular), add(t.angular_sq), add(t.photons),
                          t.weight, t.R_specular, t.T_direct, add(t.steps))
@@ -63,7 +70,7 @@ def walk_on_devices(config, tau, n, nu_in, phase, key, kappa, photons=None, meas
     # check_vma off: the walk's loop carries start replicated and become per-device
     # (the photons); the psums make every output the same on all devices
     run = jax.shard_map(share, mesh=mesh, in_specs=PartitionSpec(AXIS), out_specs=PartitionSpec(), check_vma=False)
-    return run(jnp.arange(D, dtype=jnp.int32))
+    return float_sums(run(jnp.arange(D, dtype=jnp.int32)), config.dtype)
 
 
 def run_on_devices(tasks, count: int) -> None:

@@ -125,8 +125,24 @@ def tail_lanes_from_env() -> int:
 # points of 2e4 photons took 8.0 s with 2048 lanes against 10.9 s with 16384
 # (1e4 photons 4.8 s against 7.2 s), 1024 and 4096 lanes were slower than 2048,
 # and the programs compiled faster (one phase fewer).  A GPU needs many lanes
-# in flight.  The counts are the same for any lane count; float sums (the
-# angular tallies) add in another order, so they round differently (~1e-6).
+# in flight.  Every tally is the same for any lane count (`FIXED_BITS`).
+# The angular tallies are added as integers, in units of 2^-FIXED_BITS per
+# exit (int64; vsjax runs JAX with 64-bit types), so their sums, like the
+# counts, do not depend on the order of the additions: the lanes and devices
+# change no result bit.  Each exit's weight is rounded by at most 1.2e-10,
+# far below float32's rounding of a running sum; 2^31 photons of weight 1
+# stay below int64's limit.
+FIXED_BITS = 32
+
+
+def _fixed(w):
+    return jnp.round(w.astype(jnp.float64) * 2.0**FIXED_BITS).astype(jnp.int64)
+
+
+def _unfixed(x, dtype):
+    return (x.astype(jnp.float64) * 2.0**-FIXED_BITS).astype(dtype)
+
+
 LANES_CPU = 2048
 LANES_ACCELERATOR = 16384
 LANES_ENV = "VSJAX_LANES"
@@ -393,6 +409,25 @@ def walk(
     """
     if config.devices > 1:
         return walk_on_devices(config, tau, n, nu_in, phase, key, kappa, photons, measured, first)
+    out = walk_exact(config, tau, n, nu_in, phase, key, kappa, photons, measured, first, cap, resume)
+    if config.keep_capped:
+        return float_sums(out[0], config.dtype), out[1]
+    return float_sums(out, config.dtype)
+
+
+def float_sums(tally: WalkTally, dtype) -> WalkTally:
+    """`walk_exact`'s tally with its fixed-point sums (the angular tallies, the
+    step total) in `dtype`, as `walk` returns it."""
+    ang = None if tally.angular is None else _unfixed(tally.angular, dtype)
+    ang_sq = None if tally.angular_sq is None else _unfixed(tally.angular_sq, dtype)
+    return WalkTally(tally.counts, ang, ang_sq, tally.photons, tally.weight, tally.R_specular, tally.T_direct,
+                     tally.steps.astype(dtype))
+
+
+def walk_exact(config, tau, n, nu_in, phase, key, kappa, photons=None, measured=None, first=0, cap=None, resume=None):
+    """`walk` on one device with the angular tallies and the step total as
+    integers (`FIXED_BITS`), so that several walks add exactly (`_devices.py`).
+    A resumed tally's sums (`walk`'s, in its dtype) are converted back."""
     dtype = config.dtype
     tau, n, nu_in, kappa = (jnp.asarray(x, dtype) for x in (tau, n, nu_in, kappa))
     phase = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), phase)
@@ -632,7 +667,7 @@ def walk(
         counts, ang, ang_sq, steps, kept = tallies
         hits = lanes.done.astype(jnp.int32)
         counts = counts.at[lanes.code, lanes.m].add(hits)
-        steps = steps + jnp.sum(jnp.where(lanes.done, lanes.step, 0).astype(dtype))
+        steps = steps + jnp.sum(jnp.where(lanes.done, lanes.step, 0).astype(jnp.int64))
         if grid is not None:
             left = lanes.done & ((lanes.code == FRONT) | (lanes.code == BACK))
             # exit direction in air: Snell for the polar angle, azimuth unchanged
@@ -642,8 +677,8 @@ def walk(
             it, ip, inside_grid = exit_bins(exit_cos, lanes.ux, lanes.uy, theta_edges, phi_edges, config.track_azimuth)
             w = jnp.where(left & inside_grid, jnp.power(q, lanes.m.astype(dtype)), 0)
             face = jnp.where(lanes.code == BACK, 1, 0)
-            ang = ang.at[face, it, ip].add(w)
-            ang_sq = ang_sq.at[face, it, ip].add(w * w)
+            ang = ang.at[face, it, ip].add(_fixed(w))
+            ang_sq = ang_sq.at[face, it, ip].add(_fixed(w * w))
             if measured is not None:
                 seen = left & inside_grid & measured[face, it, ip]
                 counts = counts.at[MEASURED_FRONT + face, lanes.m].add(seen.astype(jnp.int32))
@@ -682,20 +717,21 @@ def walk(
         return _Lanes(zi, zi.astype(jnp.uint32), zi, zf, zf, zf, zf + 1, zi, no, no, no, no, zi)
 
     if grid is not None:
-        ang = jnp.zeros((2, n_theta, n_phi), dtype)
-        ang_sq = jnp.zeros((2, n_theta, n_phi), dtype)
+        ang = jnp.zeros((2, n_theta, n_phi), jnp.int64)
+        ang_sq = jnp.zeros((2, n_theta, n_phi), jnp.int64)
     else:
-        ang = ang_sq = jnp.zeros((), dtype)
+        ang = ang_sq = jnp.zeros((), jnp.int64)
     if measured is not None and grid is None:
         raise ValueError("measured: needs an angular grid (config.grid)")
     rows = 4 if measured is None else 6
-    counts, steps = jnp.zeros((rows, K + 2), jnp.int32), jnp.zeros((), dtype)
+    counts, steps = jnp.zeros((rows, K + 2), jnp.int32), jnp.zeros((), jnp.int64)
     if resume is not None:  # go on from the earlier chunks' tallies, less the capped photons now walked on
         kept, before = resume
         counts = before.counts.at[INSIDE].set(0)
-        steps = before.steps - jnp.sum(jnp.where(jnp.arange(S, dtype=jnp.int32) < kept.count, kept.step, 0).astype(dtype))
+        steps = before.steps.astype(jnp.int64) - jnp.sum(
+            jnp.where(jnp.arange(S, dtype=jnp.int32) < kept.count, kept.step, 0).astype(jnp.int64))
         if grid is not None:
-            ang, ang_sq = before.angular, before.angular_sq
+            ang, ang_sq = _fixed(before.angular), _fixed(before.angular_sq)
     kept = None
     if config.keep_capped:
         fresh = new_lanes(S)
