@@ -282,7 +282,7 @@ def forward(
     BRDF/BTDF, or None),
     `stream` (None: the seed's key; an integer: `fold_in(key, stream)`, as
     `forward_batch`'s `streams`), `devices` (JAX devices sharing the photons;
-    the same counts as on one, angular tallies equal to rounding), `tail_lanes`
+    the same tallies as on one, `_devices.py`), `tail_lanes`
     (`forward_batch`'s).
 
     **Returns:** an `Estimate`.
