@@ -15,7 +15,8 @@ Methods (`FitSettings.method`):
   atanh g), kept as the reference.
 
 Measured (`benchmarks/fit.py --quick`: three thin plates, 8e3 photons, data
-from 4e4 photons with another seed, 2026-12-15): Gauss-Newton 44 evaluations,
+from 4e4 photons with another seed, 2026-12-15): Gauss-Newton 44 evaluations
+(43 since a fit walks no point twice, `Walked`, with the same numbers),
 mu 3.3 percent off (MC sigma 8.8; on model seeds 1 and 2 +0.6 and +19.6
 percent, 49 and 56 evaluations); the profiled Nelder-Mead 268 evaluations, 7
 percent off and still moving along the mu-g valley (the direction the data pin

@@ -22,7 +22,9 @@ NOTE: choices, measured on the paper's PMMA plate (tau = 10, n = 1.495, g = 0.75
   lower per-photon variance; the whole-photon walk takes ~50.  Because each photon
   ends exactly once, its ending is a single (code, interaction count) pair: the
   tallies are integer counts, exact to sum in any order, so chunks, lanes and
-  devices combine bitwise-identically.
+  devices combine bitwise-identically (lanes and devices the angular sums too,
+  which are fixed-point integers, `FIXED_BITS`; chunks pass them on in the
+  walk's dtype).
 - Forced first collision with the ballistic part done analytically.  For smooth
   faces the unscattered beam (specular reflection, direct transmission and their
   internal multiple reflections) is a geometric series in closed form; every MC
@@ -119,17 +121,10 @@ def tail_lanes_from_env() -> int:
     return int(value)
 
 
-# photons walked side by side (`Walk.lanes`) where nothing says otherwise.  On
-# a CPU the lanes' state should fit in a core's cache: measured (the bundled
-# PMMA's 12 rough-faced configurations, float32, 2 cores, 2026-12-21) three
-# points of 2e4 photons took 8.0 s with 2048 lanes against 10.9 s with 16384
-# (1e4 photons 4.8 s against 7.2 s), 1024 and 4096 lanes were slower than 2048,
-# and the programs compiled faster (one phase fewer).  A GPU needs many lanes
-# in flight.  Every tally is the same for any lane count (`FIXED_BITS`).
 # The angular tallies are added as integers, in units of 2^-FIXED_BITS per
 # exit (int64; vsjax runs JAX with 64-bit types), so their sums, like the
 # counts, do not depend on the order of the additions: the lanes and devices
-# change no result bit.  Each exit's weight is rounded by at most 1.2e-10,
+# change no tally bit.  Each exit's weight is rounded by at most 1.2e-10,
 # far below float32's rounding of a running sum; 2^31 photons of weight 1
 # stay below int64's limit.
 FIXED_BITS = 32
@@ -143,6 +138,13 @@ def _unfixed(x, dtype):
     return (x.astype(jnp.float64) * 2.0**-FIXED_BITS).astype(dtype)
 
 
+# photons walked side by side (`Walk.lanes`) where nothing says otherwise.  On
+# a CPU the lanes' state should fit in a core's cache: measured (the bundled
+# PMMA's 12 rough-faced configurations, float32, 2 cores, 2026-12-21) three
+# points of 2e4 photons took 8.0 s with 2048 lanes against 10.9 s with 16384
+# (1e4 photons 4.8 s against 7.2 s), 1024 and 4096 lanes were slower than 2048,
+# and the programs compiled faster (one phase fewer).  A GPU needs many lanes
+# in flight.  Every tally is the same for any lane count (`FIXED_BITS`).
 LANES_CPU = 2048
 LANES_ACCELERATOR = 16384
 LANES_ENV = "VSJAX_LANES"
