@@ -74,36 +74,44 @@ def _intact(folder):
                 assert f.read().rstrip().endswith("</html>"), path
 
 
-def _startup_s() -> float:
-    """A run's start-up time: Python, JAX and vsjax imported (`--help`)."""
-    t = time.perf_counter()
-    subprocess.run(_command(["--help"]), check=True, capture_output=True)
-    return time.perf_counter() - t
+def _run_killed(argv, out, marker, delay, env=None):
+    """One run of `argv` with `--out out`, killed with SIGKILL `delay` seconds
+    after `marker` first appears on its stderr (unbuffered and read as it
+    comes, so a progress bar counts as soon as it is drawn, before any line
+    end).  Returns True if it was killed, False if it ended first, which it
+    must do with a finished status."""
+    import threading
 
+    p = subprocess.Popen(_command(argv + ["--out", out]), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                         env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})})
+    seen, err = threading.Event(), bytearray()
 
-def _kill_and_resume(argv, out, t0, window, kills, seed, env=None, most=None):
-    """Runs of `argv` with `--out out` until one ends by itself (after `most`
-    kills, the next runs to its end), the i-th killed with SIGKILL at
-    t0 + U(0, 2) (1 + i / kills) window after its start, every file checked
-    after each kill.  Each resumed run goes a little further, and the windows
-    widen with each restart, so a step that cannot resume midway (one
-    wavelength's fit) ends in one of them at last.  Returns the number of kills."""
-    rng = np.random.default_rng(seed)
-    env = {**os.environ, **(env or {})}
-    for killed in range(4 * kills):
-        p = subprocess.Popen(_command(argv + ["--out", out]), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)
+    def read():  # drains stderr, so the run never blocks on a full pipe
+        while chunk := p.stderr.read1(1 << 16):
+            err.extend(chunk)
+            if marker.encode() in err:
+                seen.set()
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    while not seen.wait(0.05):
+        if p.poll() is not None:
+            break
+    killed = False
+    if seen.is_set():
         try:
-            last = most is not None and killed >= most
-            _, err = p.communicate(timeout=None if last else t0 + float(rng.uniform(0, 2)) * (1 + killed / kills) * window)
-            assert p.returncode in DONE, err
-            return killed
+            p.wait(timeout=delay)
         except subprocess.TimeoutExpired:
             p.send_signal(signal.SIGKILL)
-            p.communicate()
-        folder = out if os.path.isdir(out) else os.path.dirname(out)  # a folder of results, or a result file's
-        if os.path.exists(folder):
-            _intact(folder)
-    raise AssertionError(f"{4 * kills} resumed runs did not finish {argv[0]}")
+            killed = True
+    p.wait()
+    reader.join()
+    if not killed:
+        assert p.returncode in DONE, err[-4000:].decode(errors="replace")
+    folder = out if os.path.isdir(out) else os.path.dirname(out)  # a folder of results, or a result file's
+    if os.path.exists(folder):
+        _intact(folder)
+    return killed
 
 
 def _fit_values(path):
@@ -113,25 +121,31 @@ def _fit_values(path):
 
 # kill points the matrix makes at least (issue 8)
 KILLS = 10
+# where the demo is killed: U(0, delay) seconds after each of its stages
+# starts, so every stage is cut once, at a random moment; each resumed run
+# redoes the stage it was killed in and reaches the next.  The delays are about
+# the length of the stage in a warm run on 2 cores (the fit 9.5 s, the model's
+# BRDF/BTDF 4.5 s, the posterior's emulator 9 s and its sampler 7.7 s, the
+# report 2.7 s).
+DEMO_KILLS = (("demo: point fits", 8.0), ("demo: the fitted BRDF/BTDF", 4.0), ("demo: posteriors at", 8.0),
+              ("emulator vs walks", 6.0), ("demo: the report", 2.5))
 
 
 @pytest.mark.many_walks
 def test_demo_and_fit_killed_at_random_moments_resume_to_the_same_result(data_file, tmp_path, compile_once):
-    """`vsjax demo` killed run after run until one finishes, then `vsjax fit`
-    of the same data, until the two have made `KILLS` kills: each ends with
-    the results of an uninterrupted demo, bitwise, and no result file is ever
-    left truncated."""
+    """`vsjax demo` killed once in each of its stages, at a random moment, then
+    `vsjax fit` of the same data killed in its fit until the two have made
+    `KILLS` kills: each ends with the results of an uninterrupted demo,
+    bitwise, and no result file is ever left truncated."""
     argv = ["demo", "--data", data_file, *FIT, "--wavelengths", "560", "--sample-wavelengths", "560",
             "--ess", "30", "--max-steps", "300", "--walkers", "8", "--no-modes"]
     out, ref = str(tmp_path / "demo"), str(tmp_path / "ref")
-    t0 = _startup_s()
-    t = time.perf_counter()
+    # uninterrupted and cold: the killed runs load its compiled programs
     assert subprocess.run(_command(argv + ["--out", ref]), capture_output=True).returncode in DONE
-    T = time.perf_counter() - t  # cold: the resumed runs load its programs and take about a third of it
-    # windows scaled on the cold run: alone 9-10 kills; inside the suite, the
-    # other worker busy, 2-6 (the cold run stretches more than the warm ones)
-    demo_kills = _kill_and_resume(argv, out, t0, (T - t0) / 12, kills=12, seed=2)
-    assert demo_kills >= 2
+    rng = np.random.default_rng(2)
+    demo_kills = sum(_run_killed(argv, out, marker, float(rng.uniform(0, delay))) for marker, delay in DEMO_KILLS)
+    assert not _run_killed(argv, out, "never printed", 0.0)  # the resumed run to its end
+    assert demo_kills >= 3, demo_kills  # a kill lands after its run ended only when a stage had less left than its delay
     want = _fit_values(os.path.join(ref, "fit.nc"))
     for k, v in want.items():
         np.testing.assert_array_equal(_fit_values(os.path.join(out, "fit.nc"))[k], v)
@@ -142,27 +156,26 @@ def test_demo_and_fit_killed_at_random_moments_resume_to_the_same_result(data_fi
         assert e["steps"] == e_ref["steps"]
     _intact(out)
     assert os.path.exists(os.path.join(out, "report.html"))
-    # then `vsjax fit` of the same data: its programs are the demo's, from the
-    # cache (the same two CPU devices), so a run takes seconds; each killed
-    # at 0.2-0.9 of an uninterrupted run's time F, in fresh folders until the
-    # matrix has its kills
-    fit, fit_ref = ["fit", data_file, *FIT], str(tmp_path / "fit_ref.nc")
-    env = {"JAX_NUM_CPU_DEVICES": "2"}
-    t = time.perf_counter()
-    assert subprocess.run(_command(fit + ["--out", fit_ref]), capture_output=True, env={**os.environ, **env}).returncode == 0
-    F = time.perf_counter() - t
-    for k, v in want.items():
-        np.testing.assert_array_equal(_fit_values(fit_ref)[k], v)
-    fit_kills = 0
-    for n in range(KILLS):
-        fit_out = str(tmp_path / f"fit{n}" / "fit.nc")
-        fit_kills += _kill_and_resume(fit, fit_out, 0.2 * F, 0.35 * F, kills=4 * KILLS, seed=3 + n, env=env,
-                                      most=max(KILLS - demo_kills - fit_kills, 2))
-        for k, v in want.items():
-            np.testing.assert_array_equal(_fit_values(fit_out)[k], v)
-        if demo_kills + fit_kills >= KILLS and fit_kills >= 2:
-            break
-    assert demo_kills + fit_kills >= KILLS and fit_kills >= 2, (demo_kills, fit_kills)
+    # then `vsjax fit` of the same data, killed U(0, 6) s into its fit (about
+    # 7 s on 2 cores; its programs are the demo's, from the cache, on the same
+    # two CPU devices) until the matrix has its kills; a run that ends first
+    # is checked, and the next starts in a fresh folder
+    fit, env = ["fit", data_file, *FIT], {"JAX_NUM_CPU_DEVICES": "2"}
+    fit_kills, folders = 0, 0
+    while True:
+        fit_out = str(tmp_path / f"fit{folders}" / "fit.nc")
+        enough = demo_kills + fit_kills >= KILLS and fit_kills >= 2
+        if enough or not _run_killed(fit, fit_out, "fit:", float(rng.uniform(0, 6.0)), env=env):
+            if enough:
+                assert not _run_killed(fit, fit_out, "never printed", 0.0, env=env)  # the last, resumed to its end
+            for k, v in want.items():
+                np.testing.assert_array_equal(_fit_values(fit_out)[k], v)
+            if enough:
+                break
+            folders += 1
+            assert folders < KILLS, "the fit ends before its kills land"
+        else:
+            fit_kills += 1
 
 
 def test_unwritable_or_full_output_is_refused_before_any_work(data_file, tmp_path, capsys, monkeypatch):
