@@ -56,13 +56,16 @@ def _room_for_programs():
     make_room_for_programs(share=0.4, warn=False)
 
 
-# The longest test files first (measured 2026-12-20/21: the kill-and-resume
-# matrix ~190-230 s, notebooks 1 and 2 ~80-105 s, test_fit's Gamma search ~80 s, the
-# sample CLI ~45-60 s, the README commands ~40 s): started early, they run
-# beside the many short tests instead of leaving one worker alone at the end.
-# Each file runs on one worker (pyproject's --dist loadfile, in this order).
-_LONG_FIRST = ("test_kill_resume.py", "test_notebooks.py", "test_fit.py", "test_cli_sample.py", "test_readme.py",
-               "test_devices.py", "test_peak.py", "test_rough.py")
+# The longest test files first (measured on the whole suite, 2 cores,
+# 2026-12-21 afternoon, seconds per file: the kill-and-resume matrix 252,
+# test_fit 194 without its Gamma search, test_posterior 165, test_forward
+# 127, the notebooks 112, the Gamma search 100, test_rough 97, test_peak 81,
+# the sample CLI 73): started early, they run beside the many short tests
+# instead of leaving one worker alone at the end.  Each file runs on one
+# worker (pyproject's --dist loadfile, in this order).
+_LONG_FIRST = ("test_kill_resume.py", "test_fit.py", "test_posterior.py", "test_forward.py", "test_notebooks.py",
+               "test_gamma_search.py", "test_rough.py", "test_peak.py", "test_cli_sample.py", "test_readme.py",
+               "test_devices.py")
 
 
 def pytest_collection_modifyitems(items):

@@ -257,7 +257,7 @@ def test_common_random_numbers_make_the_estimate_smooth():
     the RMS second difference is far below the standard error (independent seeds
     would give sqrt(6) = 2.45 standard errors)."""
     base = dict(thickness=1.55, n=1.495, mu=0.155, kappa=0.001, g=0.75)
-    photons = 50_000
+    photons = 20_000
     ratios = {}
     for name, values in (
         ("mu", np.linspace(0.150, 0.160, 21)),

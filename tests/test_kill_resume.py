@@ -29,9 +29,10 @@ DONE = (0, EXIT_NOT_CONVERGED)  # a tiny sampler budget need not converge; the s
 
 @pytest.fixture(scope="module")
 def data_file(tmp_path_factory):
+    # test_cli_sample.py's data: the run's other worker loads its compiled walks
     gon = Goniometer.from_points(np.arange(5.0, 90, 10.0), np.arange(30.0, 180, 60.0), incidence_deg=(0.0, 10.0, 20.0, 30.0, 45.0))
     ds = synthesize(TRUTH, [560.0], {"a": 0.2, "b": 0.3}, goniometer=gon, brdf_incidences=(10.0, 20.0, 30.0, 45.0),
-                    btdf_incidences=(0.0, 10.0), photons=5000, steps=400, seed=4, precision="float32",
+                    btdf_incidences=(0.0,), photons=5000, steps=400, seed=4, precision="float32",
                     noise=Noise(rel=0.07, scale_max=0.03, seed=2))
     path = str(tmp_path_factory.mktemp("d") / "thin.nc")
     write_netcdf(ds, path)
