@@ -127,7 +127,9 @@ KILLS = 10
 # redoes the stage it was killed in and reaches the next.  The delays are about
 # the length of the stage in a warm run on 2 cores (the fit 9.5 s, the model's
 # BRDF/BTDF 4.5 s, the posterior's emulator 9 s and its sampler 7.7 s, the
-# report 2.7 s).
+# report 2.7 s), scaled by the machine's pace: the cold uninterrupted demo's
+# time against REF_S, its time there, alone.
+REF_S = 76.0
 DEMO_KILLS = (("demo: point fits", 8.0), ("demo: the fitted BRDF/BTDF", 4.0), ("demo: posteriors at", 8.0),
               ("emulator vs walks", 6.0), ("demo: the report", 2.5))
 
@@ -141,10 +143,13 @@ def test_demo_and_fit_killed_at_random_moments_resume_to_the_same_result(data_fi
     argv = ["demo", "--data", data_file, *FIT, "--wavelengths", "560", "--sample-wavelengths", "560",
             "--ess", "30", "--max-steps", "300", "--walkers", "8", "--no-modes"]
     out, ref = str(tmp_path / "demo"), str(tmp_path / "ref")
-    # uninterrupted and cold: the killed runs load its compiled programs
+    # uninterrupted and cold: the killed runs load its compiled programs; its
+    # time against REF_S scales the delays to this machine's pace
+    t = time.perf_counter()
     assert subprocess.run(_command(argv + ["--out", ref]), capture_output=True).returncode in DONE
+    pace = (time.perf_counter() - t) / REF_S
     rng = np.random.default_rng(2)
-    demo_kills = sum(_run_killed(argv, out, marker, float(rng.uniform(0, delay))) for marker, delay in DEMO_KILLS)
+    demo_kills = sum(_run_killed(argv, out, marker, float(rng.uniform(0, delay * pace))) for marker, delay in DEMO_KILLS)
     assert not _run_killed(argv, out, "never printed", 0.0)  # the resumed run to its end
     assert demo_kills >= 3, demo_kills  # a kill lands after its run ended only when a stage had less left than its delay
     want = _fit_values(os.path.join(ref, "fit.nc"))
@@ -157,14 +162,14 @@ def test_demo_and_fit_killed_at_random_moments_resume_to_the_same_result(data_fi
         assert e["steps"] == e_ref["steps"]
     _intact(out)
     assert os.path.exists(os.path.join(out, "report.html"))
-    # then `vsjax fit` of the same data, killed U(0, 6) s into its fit (about
-    # 10 s on 2 cores; its programs are the demo's, from the cache, on the same
+    # then `vsjax fit` of the same data, killed U(0, 6) s (times the pace)
+    # into its fit (about 10 s on 2 cores; its programs are the demo's, from the cache, on the same
     # two CPU devices) until the matrix has its kills; a run that ends before
     # its kill is checked, and the next starts in a fresh folder
     fit, env = ["fit", data_file, *FIT], {"JAX_NUM_CPU_DEVICES": "2"}
     fit_kills, folders = 0, 0
     while demo_kills + fit_kills < KILLS or fit_kills < 2:
-        if _run_killed(fit, str(tmp_path / f"fit{folders}" / "fit.nc"), "fit:", float(rng.uniform(0, 6.0)), env=env):
+        if _run_killed(fit, str(tmp_path / f"fit{folders}" / "fit.nc"), "fit:", float(rng.uniform(0, 6.0 * pace)), env=env):
             fit_kills += 1
             continue
         for k, v in want.items():
