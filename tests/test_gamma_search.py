@@ -36,7 +36,7 @@ def test_gamma_search_on_thin_plates_excludes_the_wrong_gamma():
     plates = {"a": 0.2, "b": 0.3}  # h/mu 2 and 3
     ds = synthesize(truth, [560.0], plates, goniometer=gon, brdf_incidences=(10.0, 20.0, 30.0, 45.0), btdf_incidences=(0.0,),
                     photons=DATA_PHOTONS, steps=400, seed=2, precision="float32",
-                    tail_lanes=0)  # walked once: the tail phases would cost 19 s of compiling
+                    tail_lanes=0)  # walked once: the tail phases would cost 14 s of compiling
     settings = FitSettings(photons=4000, photons_start=1000, steps=400, restarts=0, rtol=3e-3)
     res = fit_dataset(ds, settings=settings, central_starts=1, gamma_grid=(1.5, 2.5, 3.5))
     gs = json.loads(res.attrs["gamma_search"])
