@@ -162,24 +162,28 @@ def test_demo_and_fit_killed_at_random_moments_resume_to_the_same_result(data_fi
         assert e["steps"] == e_ref["steps"]
     _intact(out)
     assert os.path.exists(os.path.join(out, "report.html"))
-    # then `vsjax fit` of the same data, killed U(0, 6) s (times the pace)
-    # into its fit (about 10 s on 2 cores; its programs are the demo's, from the cache, on the same
-    # two CPU devices) until the matrix has its kills; a run that ends before
-    # its kill is checked, and the next starts in a fresh folder
+    # then `vsjax fit` of the same data, killed U(0, 6) s (times the pace) into
+    # its fit (about 10 s on 2 cores; its programs are the demo's, from the
+    # cache, on the same two CPU devices) until the matrix has its kills; a run
+    # that ends before its kill is checked, and the next starts in a fresh folder
     fit, env = ["fit", data_file, *FIT], {"JAX_NUM_CPU_DEVICES": "2"}
+
+    def fitted_as_the_demo(path):
+        for k, v in want.items():
+            np.testing.assert_array_equal(_fit_values(path)[k], v)
+
     fit_kills, folders = 0, 0
+    fit_out = str(tmp_path / "fit0" / "fit.nc")
     while demo_kills + fit_kills < KILLS or fit_kills < 2:
-        if _run_killed(fit, str(tmp_path / f"fit{folders}" / "fit.nc"), "fit:", float(rng.uniform(0, 6.0 * pace)), env=env):
+        if _run_killed(fit, fit_out, "fit:", float(rng.uniform(0, 6.0 * pace)), env=env):
             fit_kills += 1
             continue
-        for k, v in want.items():
-            np.testing.assert_array_equal(_fit_values(str(tmp_path / f"fit{folders}" / "fit.nc"))[k], v)
+        fitted_as_the_demo(fit_out)
         folders += 1
         assert folders < KILLS, "the fit ends before its kills land"
-    fit_out = str(tmp_path / f"fit{folders}" / "fit.nc")  # killed last: resumed to its end
-    assert not _run_killed(fit, fit_out, "never printed", 0.0, env=env)
-    for k, v in want.items():
-        np.testing.assert_array_equal(_fit_values(fit_out)[k], v)
+        fit_out = str(tmp_path / f"fit{folders}" / "fit.nc")
+    assert not _run_killed(fit, fit_out, "never printed", 0.0, env=env)  # killed last: resumed to its end
+    fitted_as_the_demo(fit_out)
 
 
 def test_unwritable_or_full_output_is_refused_before_any_work(data_file, tmp_path, capsys, monkeypatch):
