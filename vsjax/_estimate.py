@@ -90,6 +90,7 @@ class Estimate(eqx.Module):
     photons: Array | None = None  # MC photons followed
 
 
+@jax.jit
 def integrals(tally: WalkTally, kappa: Array) -> dict:
     """R, T, A, residual (and standard errors) for any kappa from one walk's counts."""
     counts = tally.counts.astype(tally.weight.dtype)
@@ -114,6 +115,7 @@ def integrals(tally: WalkTally, kappa: Array) -> dict:
     return out
 
 
+@eqx.filter_jit
 def estimate(tally: WalkTally, kappa: Array, config: Walk) -> Estimate:
     N = tally.photons.astype(tally.weight.dtype)
     out = integrals(tally, kappa)
@@ -381,6 +383,13 @@ def forward_batch(
         config = dataclasses.replace(config, n_steps=cap, keep_capped=False)  # as reported (the tallies keep their size)
     else:
         tally = _jit_walk_batch(*args)
-    return [
-        estimate(jax.tree_util.tree_map(lambda x: x[i], tally), kappa[i], config) for i in range(len(full))
-    ]
+    # every case's estimate in one compiled call, split on the host (eager
+    # slices and arithmetic would compile a small program per operation)
+    host = jax.device_get(_estimates(tally, kappa, config))
+    return [jax.tree_util.tree_map(lambda x: jnp.asarray(x[i]) if isinstance(x, np.ndarray) else x, host)
+            for i in range(len(full))]
+
+
+@eqx.filter_jit
+def _estimates(tally, kappa, config):
+    return eqx.filter_vmap(lambda t, k: estimate(t, k, config))(tally, kappa)

@@ -296,7 +296,8 @@ def walks_at(scene: Scene, gamma, thetas, photons, keys=None, kappa=None, shape:
         _points(scene, g_, *(jnp.asarray(x[i:i + POINTS_PER_CALL]) for x in (thetas, keys, counts, shapes, kappas, profile)))
         for i in range(0, m + pad, POINTS_PER_CALL)
     ]
-    return jax.tree_util.tree_map(lambda *x: jnp.concatenate(x)[:m], *calls)
+    # joined on the host: eager slices of device arrays compile a program per shape
+    return jax.tree_util.tree_map(lambda *x: np.concatenate(x)[:m], *jax.device_get(calls))
 
 
 @eqx.filter_jit
@@ -405,7 +406,7 @@ def _linearized(scene, gamma, photons, theta, kappa=None, walked: Walked | None 
         tallies, kappas, _, _ = walks_at(scene, gamma, thetas, counts, keys=keys, kappa=kappa, shape=False)
     else:
         side, _, _, _ = walks_at(scene, gamma, thetas[1:], counts[1:], keys=keys[1:], shape=False)
-        tallies = jax.tree_util.tree_map(lambda c, x: jnp.concatenate([c[None], x]), known[0], side)
+        tallies = jax.tree_util.tree_map(lambda c, x: np.concatenate([np.asarray(c)[None], x]), known[0], side)
         kappas = known[1][None]
     centre, Ja, Jb = _jacobians(scene, tallies, kappas[0])
     return float(kappas[0]), tuple(np.asarray(x, float) for x in centre), (np.asarray(Ja, float), np.asarray(Jb, float))

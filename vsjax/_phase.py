@@ -340,6 +340,7 @@ def _ghg_sample(u: Array, g: Array, gamma: Array) -> Array:
     return jnp.clip(c, -one, one)
 
 
+@jax.jit  # called on the host too: one program, not one per operation
 def ghg_mean_cosine(g: ArrayLike, gamma: ArrayLike) -> Array:
     """Mean cosine of the generalized Henyey-Greenstein phase function.
 

@@ -73,6 +73,7 @@ Protocol
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -327,6 +328,7 @@ def halton(count: int, dims: int, skip: int = 1) -> np.ndarray:
     return out
 
 
+@jax.jit
 def to_u(x):
     """Similarity coordinates u = (log l_tr, <cos>, Gamma, log mu_a) of x =
     (log mu, g, Gamma, log kappa): <cos> the mean cosine, l_tr = mu / (1 -
@@ -339,6 +341,7 @@ def to_u(x):
     return jnp.stack([x[..., 0] - jnp.log1p(-mc), mc, x[..., 2], x[..., 3] - x[..., 0]], axis=-1)
 
 
+@functools.partial(jax.jit, static_argnames="iterations")
 def g_of(mean_cosine, gamma, iterations: int = 60):
     """The g of a GHG phase function with that mean cosine and Gamma (bisection:
     the mean cosine grows with g), clipped to [-G_MAX, G_MAX]."""
@@ -354,6 +357,7 @@ def g_of(mean_cosine, gamma, iterations: int = 60):
     return 0.5 * (a + b)
 
 
+@jax.jit
 def from_u(u):
     g = g_of(u[..., 1], u[..., 2])
     log_mu = u[..., 0] + jnp.log1p(-u[..., 1])
@@ -401,6 +405,7 @@ class Emulator(eqx.Module):
         u = to_u(x)
         return jnp.all((u >= self.lo[None]) & (u <= self.hi[None]), axis=-1)
 
+    @eqx.filter_jit
     def __call__(self, x: Array) -> Array:
         """(W, 4) of x -> (W, V): R_T's, T_T's, then the ring means."""
         span = jnp.where(self.hi > self.lo, self.hi - self.lo, 1.0)
