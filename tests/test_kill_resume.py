@@ -19,7 +19,9 @@ import xarray as xr
 from vsjax._dataset import write_netcdf
 from vsjax._instrument import Goniometer
 from vsjax._synth import Noise, synthesize
+from vsjax._walk import TAIL_ENV
 from vsjax.cli import EXIT_NOT_CONVERGED, main
+from vsjax.report import report_is_current
 
 TRUTH = dict(mu=0.1, kappa=0.01, g=0.7, gamma=1.5)
 FIT = ["--gamma", "1.5", "--preset", "quick", "--photons", "2000", "--steps", "400", "--front", "smooth", "--back", "smooth",
@@ -46,8 +48,10 @@ def _command(argv):
 @pytest.fixture
 def compile_once(tmp_path, monkeypatch):
     # a private compilation cache (vsjax._cache): the reference run fills it,
-    # so the resumed runs load its programs and the kills land in the job
+    # so the resumed runs load its programs and the kills land in the job;
+    # the walks' tail phases as users' runs have them (tests/conftest.py)
     monkeypatch.setenv("VSJAX_CACHE_DIR", str(tmp_path / "xla"))
+    monkeypatch.delenv(TAIL_ENV, raising=False)
 
 
 def _intact(folder):
@@ -125,16 +129,19 @@ KILLS = 10
 # where the demo is killed: U(0, delay) seconds after each of its stages
 # starts, so every stage is cut once, at a random moment; each resumed run
 # redoes the stage it was killed in and reaches the next.  The delays are about
-# the length of the stage in a warm run on 2 cores (the fit 9.5 s, the model's
-# BRDF/BTDF 4.5 s, the posterior's emulator 9 s and its sampler 7.7 s, the
-# report 2.7 s), scaled by the machine's pace: the cold uninterrupted demo's
-# time against REF_S, its time there, alone.
-REF_S = 76.0
-DEMO_KILLS = (("demo: point fits", 8.0), ("demo: the fitted BRDF/BTDF", 4.0), ("demo: posteriors at", 8.0),
-              ("emulator vs walks", 6.0), ("demo: the report", 2.5))
+# the length of the stage in a warm run on 2 cores (measured 2026-12-21
+# evening: the fit 5.0-6.6 s, the model's BRDF/BTDF 2.2-2.9 s, the
+# posterior's emulator 3.7-5.3 s and its sampler 2.6-3.9 s, the report about
+# 3 s), scaled by the machine's pace: the cold uninterrupted demo's time
+# against REF_S, its time there (36 s).
+REF_S = 36.0
+DEMO_KILLS = (("demo: point fits", 5.5), ("demo: the fitted BRDF/BTDF", 2.5), ("demo: posteriors at", 4.5),
+              ("emulator vs walks", 3.0), ("demo: the report", 3.0))
+# `vsjax fit`'s kill: U(0, FIT_KILL_S) s (times the pace) after its bar
+# appears; the fit takes 5.6-6.3 s from there, so most kills land in it
+FIT_KILL_S = 5.0
 
 
-@pytest.mark.many_walks
 def test_demo_and_fit_killed_at_random_moments_resume_to_the_same_result(data_file, tmp_path, compile_once):
     """`vsjax demo` killed once in each of its stages, at a random moment, then
     `vsjax fit` of the same data killed in its fit until the two have made
@@ -162,10 +169,10 @@ def test_demo_and_fit_killed_at_random_moments_resume_to_the_same_result(data_fi
         assert e["steps"] == e_ref["steps"]
     _intact(out)
     assert os.path.exists(os.path.join(out, "report.html"))
-    # then `vsjax fit` of the same data, killed U(0, 6) s (times the pace) into
-    # its fit (about 10 s on 2 cores; its programs are the demo's, from the
-    # cache, on the same two CPU devices) until the matrix has its kills; a run
-    # that ends before its kill is checked, and the next starts in a fresh folder
+    # then `vsjax fit` of the same data (its programs are the demo's, from the
+    # cache, on the same two CPU devices), killed in its fit until the matrix
+    # has its kills; a run that ends before its kill is checked, and the next
+    # starts in a fresh folder
     fit, env = ["fit", data_file, *FIT], {"JAX_NUM_CPU_DEVICES": "2"}
 
     def fitted_as_the_demo(path):
@@ -175,7 +182,7 @@ def test_demo_and_fit_killed_at_random_moments_resume_to_the_same_result(data_fi
     fit_kills, folders = 0, 0
     fit_out = str(tmp_path / "fit0" / "fit.nc")
     while demo_kills + fit_kills < KILLS or fit_kills < 2:
-        if _run_killed(fit, fit_out, "fit:", float(rng.uniform(0, 6.0 * pace)), env=env):
+        if _run_killed(fit, fit_out, "fit:", float(rng.uniform(0, FIT_KILL_S * pace)), env=env):
             fit_kills += 1
             continue
         fitted_as_the_demo(fit_out)
@@ -204,3 +211,22 @@ def test_unwritable_or_full_output_is_refused_before_any_work(data_file, tmp_pat
     monkeypatch.setattr(shutil, "disk_usage", lambda p: real(p)._replace(free=3 * 2**20))
     assert main(["demo", "--data", data_file, "--out", str(tmp_path / "full")]) == 2
     assert "3 MiB free" in capsys.readouterr().err
+
+
+def test_a_finished_report_is_drawn_again_only_when_its_results_change(tmp_path):
+    """A resumed demo skips the report (`report_is_current`) only while the page
+    and every figure it shows are newer than the results it reads."""
+    for name in ("fit.nc", "posterior_560nm.nc", "corner_560nm.png", "fit_spectra.png"):
+        (tmp_path / name).write_text("")
+    (tmp_path / "report.html").write_text("<img src='fit_spectra.png'><img src='corner_560nm.png'></html>")
+    at = lambda name, t: os.utime(tmp_path / name, ns=(t, t))
+    for name, t in (("fit.nc", 1), ("posterior_560nm.nc", 2), ("fit_spectra.png", 3), ("corner_560nm.png", 4),
+                    ("report.html", 5)):
+        at(name, t * 10**9)
+    assert report_is_current(str(tmp_path))
+    at("posterior_560nm.nc", 4 * 10**9)  # a posterior written after a figure: draw again
+    assert not report_is_current(str(tmp_path))
+    at("posterior_560nm.nc", 2 * 10**9)
+    os.remove(tmp_path / "corner_560nm.png")
+    assert not report_is_current(str(tmp_path))
+    assert not report_is_current(str(tmp_path / "nothing"))

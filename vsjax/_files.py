@@ -27,6 +27,17 @@ def save_figure(fig, path: str, dpi: int = 110) -> None:
     replace_atomically(path, lambda tmp: fig.savefig(tmp, dpi=dpi, format=fmt))
 
 
+def up_to_date(paths, sources) -> bool:
+    """Whether every file of `paths` exists and was written after every
+    existing file of `sources`: a resumed job does not draw again what it drew
+    from the same results."""
+    try:
+        made = min(os.stat(p).st_mtime_ns for p in paths)
+    except FileNotFoundError:
+        return False
+    return all(made > os.stat(s).st_mtime_ns for s in sources if os.path.exists(s))
+
+
 def write_text(path: str, text: str) -> None:
     def write(tmp):
         with open(tmp, "w") as f:

@@ -486,11 +486,11 @@ def _demo(args) -> int:
     import os
 
     from ._dataset import validate
-    from ._files import check_output, save_figure, write_text
+    from ._files import check_output, save_figure, up_to_date, write_text
     from ._peak import plot_peaks
     from .data import default_dataset_path
     from .plot import plot_fit_distributions, plot_fit_integrals, plot_fit_spectra
-    from .report import write_report
+    from .report import report_is_current, write_report
 
     out = args.out
     data = args.data or default_dataset_path()
@@ -532,9 +532,11 @@ def _demo(args) -> int:
         stages.finish()
     front, back = _surface(args.front, "front"), _surface(args.back, "back")
     stages.start("fit", f"point fits at {len(fit_wl)} wavelengths" + (", Gamma searched at 560 nm" if args.gamma is None else ""))
-    res = _run_fit(ds, args, os.path.join(out, "fit.nc"), data_path=os.path.abspath(data))
-    save_figure(plot_fit_spectra(res, ds), os.path.join(out, "spectra.png"), 120)
-    save_figure(plot_fit_integrals(res), os.path.join(out, "fit_integrals.png"), 110)
+    fit_path = os.path.join(out, "fit.nc")
+    res = _run_fit(ds, args, fit_path, data_path=os.path.abspath(data))
+    if not up_to_date([os.path.join(out, f) for f in ("spectra.png", "fit_integrals.png")], [fit_path, data]):
+        save_figure(plot_fit_spectra(res, ds), os.path.join(out, "spectra.png"), 120)
+        save_figure(plot_fit_integrals(res), os.path.join(out, "fit_integrals.png"), 110)
     stages.finish()
     centre = min(fit_wl, key=lambda w: abs(w - 560.0))
     stages.start("model", f"the fitted BRDF/BTDF at {centre:g} nm against the measured ones")
@@ -562,7 +564,10 @@ def _demo(args) -> int:
         doc["posteriors"] = _sample_starts(ds, starts, settings, out, args, rec, (args.front, args.back))["wavelengths"]
         stages.finish()
     stages.start("report", "the report")
-    page = write_report(out) if sampled else write_report(os.path.join(out, "fit.nc"))
+    if report_is_current(out):  # a resumed demo that had finished
+        page = os.path.join(out, "report.html")
+    else:
+        page = write_report(out) if sampled else write_report(fit_path)
     stages.finish()
     doc.update(out=out, report=page, figures=figures)
     if relief is not None:

@@ -21,11 +21,12 @@ import glob
 import html
 import json
 import os
+import re
 
 import numpy as np
 from matplotlib.figure import Figure
 
-from ._files import save_figure, write_text
+from ._files import save_figure, up_to_date, write_text
 
 LABELS = dict(mu="mu (mm)", kappa="kappa", g="g", gamma="Gamma", mean_cosine="mean cosine")
 ORDER = ("mu", "kappa", "g", "gamma", "mean_cosine")
@@ -177,6 +178,19 @@ def _prior_moves(prior: dict) -> str:
     tail = f" The posterior still reaches {', '.join(f'{n} {side}' for n, side in still)}." if still else ""
     return (f"<p>The chain piled against bounds of the default prior box, which moved out and the posterior was redone "
             f"({html.escape(said)}); the box below is the last.{html.escape(tail)}</p>")
+
+
+def report_is_current(folder: str) -> bool:
+    """Whether `folder`'s report.html and every figure it shows were written
+    after the results it reads (fit.nc, posterior_<nm>nm.nc): then
+    `write_report(folder)` would draw the same again."""
+    page = os.path.join(folder, "report.html")
+    if not os.path.exists(page):
+        return False
+    with open(page) as f:
+        figures = re.findall(r"<img src='([^']+)'>", f.read())
+    sources = [os.path.join(folder, "fit.nc"), *glob.glob(os.path.join(folder, "posterior_*nm.nc"))]
+    return up_to_date([page, *(os.path.join(folder, name) for name in figures)], sources)
 
 
 def write_report(result: str, out: str | None = None) -> str:
