@@ -538,9 +538,8 @@ def _along_valley(scene, gamma, photons, theta, f0, J, Rs, Ts, kappa, walked=Non
 
 
 def sized(scene: Scene, photons: int) -> Scene:
-    """The scene compiled for `photons` photons per configuration (its walks'
-    lanes: as many as photons, up to the lane cap); fewer photons then run in
-    the same program."""
+    """The scene for at most `photons` photons per configuration; fewer photons
+    then run in the same program."""
     scene = eqx.tree_at(lambda s: s.config.n_photons, scene, int(photons))
     if scene.shape is not None:
         scene = eqx.tree_at(lambda s: s.shape.config.n_photons, scene, SHAPE_PHOTONS * int(photons))

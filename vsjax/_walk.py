@@ -237,8 +237,8 @@ Walk.__init__.__doc__ = """**Arguments:**
 - `n_photons`: photons to follow (after the analytic ballistic part).
 - `n_steps`: the most steps (interactions or face hits) one photon may take
   after its forced first collision; what is still inside then is the `residual`.
-- `lanes`: photons processed side by side (memory scales with this, not with
-  `n_photons`); default `lanes_default()`.
+- `lanes`: photons processed side by side, all of them even for fewer photons
+  (memory scales with this, not with `n_photons`); default `lanes_default()`.
 - `block`: steps between refills of finished lanes.
 - `grid`: exit-direction bins for BRDF/BTDF tallies, or None for integrals only.
 - `track_azimuth`: follow the azimuth (needed for angular tallies at oblique
@@ -706,7 +706,11 @@ def walk_exact(config, tau, n, nu_in, phase, key, kappa, photons=None, measured=
         lanes, tallies = record(lanes, tallies)
         return lanes, next_photon, tallies
 
-    width = min(config.lanes, config.n_photons)
+    # all the lanes whatever the photon count, so walks of different counts
+    # are one program (compiled once, `_cache.py`); spare lanes cost nothing
+    # measurable (1000 photons of 12 rough configurations: 1.0-1.1 s per call
+    # with 1000 lanes and with 2048, 2026-12-21)
+    width = config.lanes
     widths = [width]
     while config.tail_lanes and widths[-1] // _NARROWING >= config.tail_lanes:
         widths.append(widths[-1] // _NARROWING)
