@@ -708,8 +708,8 @@ def walk_exact(config, tau, n, nu_in, phase, key, kappa, photons=None, measured=
 
     # all the lanes whatever the photon count, so walks of different counts
     # are one program (compiled once, `_cache.py`); spare lanes cost nothing
-    # measurable (1000 photons of 12 rough configurations: 1.0-1.1 s per call
-    # with 1000 lanes and with 2048, 2026-12-21)
+    # measurable (1000 photons of 12 rough configurations, tail phases on:
+    # 1.03-1.14 s per call on 1000 lanes, 1.00-1.25 s on 2048, 2026-12-21)
     width = config.lanes
     widths = [width]
     while config.tail_lanes and widths[-1] // _NARROWING >= config.tail_lanes:
