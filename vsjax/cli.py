@@ -542,7 +542,7 @@ def _demo(args) -> int:
     stages.start("model", f"the fitted BRDF/BTDF at {centre:g} nm against the measured ones")
     panels = {f"fit_{q.lower()}_{plate}_{centre:g}nm.png": (plate, q) for plate in map(str, ds["plate"].values) for q in ("BRDF", "BTDF")}
     figures = list(panels)
-    if not all(os.path.exists(os.path.join(out, f)) for f in figures):  # else drawn before, from this same fit
+    if not up_to_date([os.path.join(out, f) for f in figures], [fit_path]):  # else drawn before, from this same fit
         more = 1 if args.preset == "quick" else 4  # the fit's photons, or four times (smoother lines)
         # each program walks once: at the quick preset's photons compiling
         # outweighs walking, and without the tail phases it takes 16 s, not 28 s
