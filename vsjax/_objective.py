@@ -74,7 +74,8 @@ _GOLDEN_STEPS = 40
 # the shape plate's walks: a stream apart from the configurations' (0 .. C-1),
 # with SHAPE_PHOTONS times the configurations' photons: the rings' MC error is
 # larger than the integrals' (measured: 1-3 percent per ring at 2e4 photons on a
-# plate of h/mu = 2), and a thin plate's walks are short, so this costs little
+# plate of h/mu = 2).  Cheap where the plate is thin; not where the thinnest is
+# thick (the bundled PMMA's, h/mu ~13: a third of its Gamma search, 2026-12-21)
 SHAPE_STREAM = 2**30
 SHAPE_PHOTONS = 8
 
