@@ -65,8 +65,8 @@ G_MAX = 0.995
 # forward-difference step of the Gauss-Newton Jacobian in log mu and atanh g:
 # wide against the scale over which common-random-number walks decorrelate
 # (~1 percent), small against the curvature of R and T.  Measured 2026-12-21
-# (the quick demo's cold search fit, the shape walks joined): at 0.05 the
-# secants' jitter shortens the steps, ten iterations crept along the valley;
+# (the quick demo's cold search fit, the shape walks joined): at 0.05 ten
+# iterations crept along the valley (short steps, as noisy secants give);
 # 0.1 converged in three, to a lower Phi.  Not yet changed: it moves every fit
 FD_STEP = 0.05
 
