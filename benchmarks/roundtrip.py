@@ -2,6 +2,7 @@
 
     python benchmarks/roundtrip.py            # everything (about 35 minutes on 2 cores)
     python benchmarks/roundtrip.py --quick    # 2 sets, standard preset, 3 noise seeds
+    python benchmarks/roundtrip.py --fixed-only   # part 1 alone (about 25 minutes)
 
 The paper's three plates (1.55, 1.98, 3.15 mm), n = 1.495, smooth faces, the
 virtual goniometer, one wavelength, for five parameter sets spanning the paper's
@@ -149,6 +150,8 @@ def main(argv=None):
                     help="only the Gamma-searched rows (about 20 minutes), into results/roundtrip_searched.json")
     ap.add_argument("--thin", action="store_true",
                     help="all sets with an h/mu 2 plate, Gamma fixed and searched (about 45 minutes), into results/roundtrip_thin.json")
+    ap.add_argument("--fixed-only", action="store_true",
+                    help="only the Gamma-fixed rows, both presets (about 25 minutes), into results/roundtrip_fixed.json")
     ap.add_argument("--noise-only", action="store_true",
                     help="only the noise-seed table (set 0, Gamma fixed), into results/roundtrip_noise.json")
     args = ap.parse_args(argv)
@@ -161,7 +164,7 @@ def main(argv=None):
         presets={p: dataclasses.asdict(FIT_PRESETS[p]) for p in ("standard", "precise")},
         fixed=[], searched=[], noise=[],
     )
-    name = "roundtrip_noise.json" if args.noise_only else "roundtrip_thin.json" if args.thin else "roundtrip_searched.json" if args.searched_only else "roundtrip.json"
+    name = "roundtrip_fixed.json" if args.fixed_only else "roundtrip_noise.json" if args.noise_only else "roundtrip_thin.json" if args.thin else "roundtrip_searched.json" if args.searched_only else "roundtrip.json"
     path = os.path.join(HERE, "results", name)
 
     def save():
@@ -188,6 +191,10 @@ def main(argv=None):
             print(f"| {truth['mu']}, {truth['kappa']}, {truth['g']}, {truth['gamma']} | {preset} | "
                   + " | ".join(f"{pct(row[f'{k}_error'])} ({100 * row[f'{k}_sigma_mc']:.2f})" for k in (*KEYS, "mean_cosine"))
                   + f" | {row['evaluations']} | {row['wall_s']:.0f} |", flush=True)
+
+    if args.fixed_only:
+        print(f"\nwrote {path}")
+        return
 
     print("\n## Gamma searched, noise-free, standard preset: error %")
     print("| set | plates | Gamma | interval | determined | chi^2 noise | mean cosine | mu | kappa | g | s |")

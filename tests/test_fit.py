@@ -102,6 +102,48 @@ def test_significantly_better_needs_the_data_noise_and_the_mc_jitter():
     assert not _significantly_better(scene, (r, sigma), (None, None))  # failed walks are never better
 
 
+def test_information_noise_and_a_valley_lost_in_it():
+    """`_fit._information_noise` against the spread of sum a b / var over 2e4
+    draws of two independent noisy derivative estimates (1.6 percent
+    sampling error on a standard deviation), and its estimate of the variance
+    unbiased over 4000 draws (about 2 percent sampling error); then `_uncertainty`: a strong direction keeps
+    the sigma of (J^T S^-1 J)^-1, and a valley whose cross-product
+    information is within INFO_MARGIN of its noise is reported at the cap,
+    not determined, however large that information came out."""
+    rng = np.random.default_rng(3)
+    n = 24
+    var = np.full(n, 0.007**2)
+    t = np.linspace(0.0, 1.0, n)
+    s = 0.005 * (1 + 0.5 * np.sin(7 * t))  # the valley's derivative, per residual
+    tau = 0.03  # a secant's noise, as at the standard preset (roundtrip set 5)
+    a = s + tau * rng.normal(size=(20_000, n))
+    b = s + tau * rng.normal(size=(20_000, n))
+    spread = np.std(np.sum(a * b / var, axis=1))
+    exact = math.sqrt(np.sum((2 * s**2 * tau**2 + tau**4) / var**2))
+    assert abs(spread / exact - 1) < 0.05, (spread, exact)
+    est = _fit._information_noise(a[:4000].T, b[:4000].T, var)
+    assert abs(np.mean(est**2) / exact**2 - 1) < 0.06, (np.mean(est**2), exact**2)
+
+    # R/R_E, T/T_E in (log mu, logit kappa, atanh g): a strong column, kappa's, and the valley
+    strong, kap = 2 * t - 1, -0.5 * (1 + t**2)
+    scene = SimpleNamespace(R_E=np.ones(n // 2), T_E=np.ones(n // 2), rel_uncertainty=np.full(n, 0.07), shape=None)
+    mc = np.full(n // 2, 0.007)
+    pinned = np.stack([20 * s, kap, strong], axis=1)  # no direction near the cap
+    same = _fit._uncertainty(scene, (pinned, pinned), mc, mc, 0.1, 0.01, 0.5, 1.5)  # no noise: no margin
+    cov = np.linalg.inv(pinned.T @ (pinned / var[:, None]))
+    assert same["mu_mc"] == pytest.approx(0.1 * math.sqrt(cov[0, 0]), rel=1e-9)
+    assert same["g_mc"] == pytest.approx(0.75 * math.sqrt(cov[2, 2]), rel=1e-9)
+    exact_J = np.stack([s, kap, strong], axis=1)
+    capped, lucky = 0, 0
+    for _ in range(50):
+        Ja, Jb = (exact_J + np.stack([tau * rng.normal(size=n), np.zeros(n), np.zeros(n)], axis=1) for _ in "ab")
+        F = Ja.T @ (Jb / var[:, None])
+        lucky += np.linalg.eigvalsh(0.5 * (F + F.T))[0] > 1.0  # the plain cross product: some information
+        u = _fit._uncertainty(scene, (Ja, Jb), mc, mc, 0.1, 0.01, 0.5, 1.5)
+        capped += u["mu_mc"] > 0.1 * 0.5 * _fit._SIGMA_CAP and not u["determined"]
+    assert lucky >= 10 and capped >= 45, (lucky, capped)
+
+
 # --- a tiny dataset ---------------------------------------------------------------
 
 

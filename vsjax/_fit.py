@@ -64,11 +64,14 @@ DEFAULT_START = dict(mu=0.1, kappa=1e-3, g=0.7)
 G_MAX = 0.995
 # forward-difference step of the Gauss-Newton Jacobian in log mu and atanh g:
 # wide against the scale over which common-random-number walks decorrelate
-# (~1 percent), small against the curvature of R and T.  Measured 2026-12-21
+# (~1 percent), small against the curvature of R and T (the secant's bias
+# moves the fixed point by about FD_STEP/2 times the residuals' second over
+# first derivative, in units of the parameter's standard deviation: a few
+# percent of it where that ratio is of order one).  Measured 2026-12-21
 # (the quick demo's cold search fit, the shape walks joined): at 0.05 ten
-# iterations crept along the valley (short steps, as noisy secants give);
-# 0.1 converged in three, to a lower Phi.  Not yet changed: it moves every fit
-FD_STEP = 0.05
+# iterations crept along the valley (short steps, as noisy secants give) to
+# Phi 0.234; at 0.1 three converged, to Phi 0.120
+FD_STEP = 0.1
 
 
 @dataclasses.dataclass(frozen=True)
@@ -669,6 +672,20 @@ def _simplex_stages(scene, gamma, theta, settings, stages):
 _SIGMA_CAP = 1.0
 
 
+# an eigenvalue of the information counts from this many of its standard
+# deviations above zero (one-sided, about 98 percent)
+INFO_MARGIN = 2.0
+
+
+def _information_noise(a, b, var):
+    """Standard deviation of the information sum_i a_i b_i / var_i along each
+    direction (columns of `a`, `b`: two independent noisy estimates of the
+    residuals' derivative s_i along it).  With a = s + n_a, b = s + n_b and
+    independent Gaussian noise of variance tau^2, var(a b) = 2 s^2 tau^2 +
+    tau^4, and (a^2 - b^2)^2 / 4 estimates it without bias."""
+    return np.sqrt(np.sum((a**2 - b**2) ** 2 / 4 / var[:, None] ** 2, axis=0))
+
+
 def _uncertainty(scene: Scene, J, R_stderr, T_stderr, mu, kappa, g, gamma) -> dict:
     """Standard deviations from two independent estimates J = (Ja, Jb) of the
     Jacobian (2C, 3) of R/R_E, T/T_E in (log mu, logit kappa, atanh g) and the
@@ -679,8 +696,16 @@ def _uncertainty(scene: Scene, J, R_stderr, T_stderr, mu, kappa, g, gamma) -> di
     data pin least that noise is larger than the signal at the standard preset,
     and J^T S^-1 J from one estimate would be inflated by it (measured: the MC
     part of the sigma understated 3-7x).  The cross product Ja^T S^-1 Jb of two
-    independent estimates has no such bias.  A direction whose information is
-    below 1 / _SIGMA_CAP^2 is reported at that cap and flagged."""
+    independent estimates has no such bias, but along that direction it is
+    itself noisy: its eigenvalue is lowered by `INFO_MARGIN` times its standard
+    deviation (`_information_noise`), so a direction counts only by the
+    information it has beyond that noise.  Measured (set 5 of
+    benchmarks/roundtrip.py, mu 0.2, kappa 1e-4, g 0.5, Gamma 3.5, standard
+    preset): at the fit, mu 45 percent low along the valley, the cross product's
+    valley eigenvalue was 258 (a sigma of 6 percent) against a noise of about
+    130, and -112 at the truth; Phi along the valley between them is flat
+    within its jitter.  A direction whose information is below
+    1 / _SIGMA_CAP^2 is reported at that cap and flagged."""
     Ja, Jb = J
     E = np.concatenate([np.asarray(scene.R_E, float), np.asarray(scene.T_E, float)])
     mc = np.concatenate([R_stderr, T_stderr]) / E  # relative
@@ -693,6 +718,9 @@ def _uncertainty(scene: Scene, J, R_stderr, T_stderr, mu, kappa, g, gamma) -> di
     for tag, var in (("", np.asarray(scene.rel_uncertainty, float) ** 2 + mc**2), ("_mc", mc**2)):
         F = Ja.T @ (Jb / var[:, None])
         w, v = np.linalg.eigh(0.5 * (F + F.T))
+        w = w - INFO_MARGIN * _information_noise(Ja @ v, Jb @ v, var)
+        order = np.argsort(w)
+        w, v = w[order], v[:, order]
         floor = 1 / _SIGMA_CAP**2
         cov = (v / np.maximum(w, floor)) @ v.T  # (3, 3) in (log mu, logit kappa, atanh g)
         s = np.sqrt(np.diag(cov))
