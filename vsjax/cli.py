@@ -427,7 +427,7 @@ DEMO_SAMPLED = "560"
 DEMO_MIB = 100
 # seconds per fitted wavelength, for the Gamma search (besides the central
 # wavelength's own fit), per sampled wavelength: the time-left estimate.
-# Measured on the bundled PMMA (rough faces, 2 cores, README): quick
+# Measured on the bundled PMMA (rough faces, 2 cores, docs/measurements.md): quick
 # (2026-12-20) 144 s for the search with the 560 nm fit, 90 s for the four
 # other wavelengths (two sides at once), 138 s for the posterior with two moves
 # of the prior's bounds; standard (2026-12-15, before the faster Beckmann
