@@ -699,13 +699,16 @@ def _uncertainty(scene: Scene, J, R_stderr, T_stderr, mu, kappa, g, gamma) -> di
     independent estimates has no such bias, but along that direction it is
     itself noisy: its eigenvalue is lowered by `INFO_MARGIN` times its standard
     deviation (`_information_noise`), so a direction counts only by the
-    information it has beyond that noise.  Measured (set 5 of
+    information it has beyond that noise.  A direction whose information is
+    below 1 / _SIGMA_CAP^2 is reported at that cap and flagged.
+
+    NOTE (a known defect): the central differences are biased along the valley,
+    a near-cancellation of the mu and g columns.  Measured (set 5 of
     benchmarks/roundtrip.py, mu 0.2, kappa 1e-4, g 0.5, Gamma 3.5, standard
-    preset): at the fit, mu 45 percent low along the valley, the cross product's
-    valley eigenvalue was 258 (a sigma of 6 percent) against a noise of about
-    130, and -112 at the truth; Phi along the valley between them is flat
-    within its jitter.  A direction whose information is below
-    1 / _SIGMA_CAP^2 is reported at that cap and flagged."""
+    preset): at the fit, mu 45 percent low, the MC-only valley eigenvalue was
+    270 with a noise of 87 (-112 at the truth), so mu's MC sigma came out 5.5
+    percent (3.3 without the margin), while Phi along the valley from the fit
+    to the truth is flat within its jitter."""
     Ja, Jb = J
     E = np.concatenate([np.asarray(scene.R_E, float), np.asarray(scene.T_E, float)])
     mc = np.concatenate([R_stderr, T_stderr]) / E  # relative
