@@ -104,12 +104,15 @@ def test_significantly_better_needs_the_data_noise_and_the_mc_jitter():
 
 def test_information_noise_and_a_valley_lost_in_it():
     """`_fit._information_noise` against the spread of sum a b / var over 2e4
-    draws of two independent noisy derivative estimates (1.6 percent
-    sampling error on a standard deviation), and its estimate of the variance
-    unbiased over 4000 draws (about 2 percent sampling error); then `_uncertainty`: a strong direction keeps
-    the sigma of (J^T S^-1 J)^-1, and a valley whose cross-product
-    information is within INFO_MARGIN of its noise is reported at the cap,
-    not determined, however large that information came out."""
+    draws of two independent noisy derivative estimates (1.6 percent sampling
+    error on a standard deviation; 3 of them allowed), and its variance
+    estimate unbiased over 4000 draws (0.9 percent sampling error, measured on
+    4e4 draws; 3 of them allowed).  Then `_uncertainty`: without noise the
+    sigma of (J^T S^-1 J)^-1; a valley whose cross-product information is
+    within INFO_MARGIN of its noise is reported at the cap and not determined
+    (measured over 2000 draws: 98 percent of them, so at least 45 of 50),
+    while the plain cross product claims information in 41 percent (at least
+    10 of 50, 3 binomial sigma below)."""
     rng = np.random.default_rng(3)
     n = 24
     var = np.full(n, 0.007**2)
@@ -122,7 +125,7 @@ def test_information_noise_and_a_valley_lost_in_it():
     exact = math.sqrt(np.sum((2 * s**2 * tau**2 + tau**4) / var**2))
     assert abs(spread / exact - 1) < 0.05, (spread, exact)
     est = _fit._information_noise(a[:4000].T, b[:4000].T, var)
-    assert abs(np.mean(est**2) / exact**2 - 1) < 0.06, (np.mean(est**2), exact**2)
+    assert abs(np.mean(est**2) / exact**2 - 1) < 0.03, (np.mean(est**2), exact**2)
 
     # R/R_E, T/T_E in (log mu, logit kappa, atanh g): a strong column, kappa's, and the valley
     strong, kap = 2 * t - 1, -0.5 * (1 + t**2)
@@ -140,6 +143,7 @@ def test_information_noise_and_a_valley_lost_in_it():
         F = Ja.T @ (Jb / var[:, None])
         lucky += np.linalg.eigvalsh(0.5 * (F + F.T))[0] > 1.0  # the plain cross product: some information
         u = _fit._uncertainty(scene, (Ja, Jb), mc, mc, 0.1, 0.01, 0.5, 1.5)
+        # at the cap mu's sigma is about mu x _SIGMA_CAP (the valley is mostly log mu): half of it is the bar
         capped += u["mu_mc"] > 0.1 * 0.5 * _fit._SIGMA_CAP and not u["determined"]
     assert lucky >= 10 and capped >= 45, (lucky, capped)
 
