@@ -148,6 +148,53 @@ def test_information_noise_and_a_valley_lost_in_it():
     assert lucky >= 10 and capped >= 45, (lucky, capped)
 
 
+
+
+def test_valley_direction_profiles_kappa_and_a_refuting_scan_widens_the_valley():
+    """`_valley_direction` on a Jacobian with a known mu-g valley: with kappa's
+    column nearly zero (low absorption) the 3-D weakest direction is kappa's
+    own, the profiled one is the valley, and its curvature is the valley's
+    sum w (J u)^2.  `_valley_sigma`: a scan of Phi that agrees with the
+    linearised curvature leaves it (None); a flat-floored one, or one whose
+    curvature is within two of its standard deviations of zero, widens the
+    valley (to sqrt(jitter / curvature), to the cap); and `_uncertainty` then
+    reports mu's MC sigma at the scan's, with kappa following."""
+    n = 24
+    t = np.linspace(0.0, 1.0, n)
+    a, e = 2 * t - 1, np.sin(9 * t)  # mu's column; the valley's leftover, orthogonal-ish
+    alpha, eps = 4.0, 1e-2
+    J = np.stack([a, 1e-4 * (1 + t), alpha * a + eps * e], axis=1)  # g's column nearly alpha x mu's
+    scene = SimpleNamespace(R_E=np.ones(n // 2), T_E=np.ones(n // 2), rel_uncertainty=np.full(n, 0.07), shape=None,
+                            weight=np.ones(n // 2))
+    mc = np.full(n // 2, 0.007)
+    weakest3 = _fit._uncertainty(scene, (J, J), mc, mc, 0.1, 1e-4, 0.5, 1.5)["weakest"]
+    assert abs(weakest3[1]) > 0.99  # kappa's own
+    d, curvature = _fit._valley_direction(scene, (J, J), mc, mc)
+    expect = np.array([alpha, -1.0]) / math.hypot(alpha, 1.0)
+    assert np.allclose(d, expect, atol=1e-3), d
+    F = J.T @ (J / (0.07**2 + 0.007**2))
+    u = np.array([d[0], -(F[1, [0, 2]] @ d) / F[1, 1], d[1]])
+    assert curvature == pytest.approx(float(np.sum((J @ u) ** 2)), rel=1e-9)
+
+    ts = np.concatenate([_fit._VALLEY_OFFSETS[0], [0.0], _fit._VALLEY_OFFSETS[1]])
+    jitter = 1e-4
+    assert _fit._valley_sigma(ts, 0.05 * ts**2 + 1e-3, jitter, 0.04) is None  # as steep as linearised
+    assert _fit._valley_sigma(ts, 0.002 * ts**2 + 1e-3, jitter, 0.04) == pytest.approx(math.sqrt(jitter / 0.002))
+    assert _fit._valley_sigma(ts, np.full(7, 1e-3), jitter, 0.04) == _fit._SIGMA_CAP  # flat: no minimum
+    assert _fit._valley_sigma(ts, 0.002 * (ts - 2) ** 2, jitter, 0.04) == _fit._SIGMA_CAP  # vertex beyond the scan
+
+    kappa = 1e-3
+    J2 = np.stack([a, -0.5 * (1 + t**2), alpha * a + 0.5 * e], axis=1)  # a valley pinned to ~0.2 in total
+    plain = _fit._uncertainty(scene, (J2, J2), mc, mc, 0.1, kappa, 0.5, 1.5)
+    d2, _ = _fit._valley_direction(scene, (J2, J2), mc, mc)
+    wide = _fit._uncertainty(scene, (J2, J2), mc, mc, 0.1, kappa, 0.5, 1.5, _fit.Valley(d2, 0.5))
+    assert plain["mu_mc"] < 0.1 * 0.1  # the MC part alone pins it well
+    assert wide["mu_mc"] == pytest.approx(0.1 * 0.5 * abs(d2[0]), rel=0.02)  # the scan's sigma, along log mu
+    assert wide["g_mc"] == pytest.approx(0.75 * 0.5 * abs(d2[1]), rel=0.05) and wide["kappa_mc"] > plain["kappa_mc"]
+    # the total grows by the MC part's growth (the data's part is the linearisation's)
+    assert wide["mu"] ** 2 - plain["mu"] ** 2 == pytest.approx(wide["mu_mc"] ** 2 - plain["mu_mc"] ** 2, rel=1e-6)
+    assert plain["determined"] and wide["determined"]  # 0.5 is under the cap
+    assert not _fit._uncertainty(scene, (J2, J2), mc, mc, 0.1, kappa, 0.5, 1.5, _fit.Valley(d2, _fit._SIGMA_CAP))["determined"]
 # --- a tiny dataset ---------------------------------------------------------------
 
 

@@ -513,34 +513,117 @@ def _significantly_better(scene, held, free) -> bool:
 _VALLEY_OFFSETS = np.array([[-0.75, -0.5, -0.25], [0.25, 0.5, 0.75]])
 
 
-def _along_valley(scene, gamma, photons, theta, f0, J, Rs, Ts, kappa, walked=None):
-    """A move along the direction the data pin least, or None.
+class Valley(NamedTuple):
+    """A scan of `_along_valley` that refuted the linearisation: the unit
+    direction in (log mu, atanh g) and the MC standard deviation along it
+    (`_valley_sigma`)."""
+
+    direction: np.ndarray
+    sigma: float
+
+
+def _valley_direction(scene, J, Rs, Ts):
+    """The unit direction in (log mu, atanh g) the data pin least with kappa
+    profiled out (the weakest eigenvector of the Schur complement of the
+    cross-product information), and the linearised curvature of Phi along it
+    (sum w (Ja u)(Jb u), u the direction with kappa following by the
+    profile); None where the walks failed.
+
+    NOTE: not the weakest direction of the 3-D information: at low kappa that
+    one is kappa's own and the mu-g valley's is second.  Measured (set 5 of
+    benchmarks/roundtrip.py, standard preset): the 3-D weakest direction's
+    (mu, g) part was under 0.3, and the fit stopped at mu -45 percent; along
+    the profiled direction the search moved it to -32 percent."""
+    Ja, Jb = J
+    E = np.concatenate([np.asarray(scene.R_E, float), np.asarray(scene.T_E, float)])
+    var = np.asarray(scene.rel_uncertainty, float) ** 2 + (np.concatenate([Rs, Ts]) / E) ** 2
+    F = 0.5 * (Ja.T @ (Jb / var[:, None]) + Jb.T @ (Ja / var[:, None]))
+    if not (np.all(np.isfinite(F)) and F[1, 1] > 0):
+        return None
+    i = [0, 2]
+    d = np.linalg.eigh(F[np.ix_(i, i)] - np.outer(F[i, 1], F[1, i]) / F[1, 1])[1][:, 0]
+    d = d * np.sign(d[0])
+    u = np.array([d[0], -(F[1, i] @ d) / F[1, 1], d[1]])
+    w = np.tile(np.asarray(scene.weight, float), 2)
+    return d, float(np.sum(w * (Ja @ u) * (Jb @ u)))
+
+
+def _valley_sigma(t, f, jitter, curvature):
+    """The valley's standard deviation from a scan (t, f) of Phi along it,
+    each f with an independent MC jitter of that standard deviation, where
+    the scan refutes the linearised `curvature`, else None.  Refuted: the
+    least-squares parabola's curvature plus two of its standard deviations is
+    below it.  Then: the half-width of the range over which the parabola stays
+    within one jitter of its minimum, sqrt(jitter / curvature), or
+    `_SIGMA_CAP` where its curvature is not two standard deviations above zero
+    or its vertex lies outside the scan."""
+    X = np.stack([t**2, t, np.ones_like(t)], axis=1)
+    (a, b, _), sd_a = np.linalg.lstsq(X, f, rcond=None)[0], jitter * math.sqrt(np.linalg.inv(X.T @ X)[0, 0])
+    if not a + 2 * sd_a < curvature:
+        return None
+    if not (a > 2 * sd_a and t[0] <= -b / (2 * a) <= t[-1]):
+        return _SIGMA_CAP
+    return float(min(math.sqrt(jitter / a), _SIGMA_CAP))
+
+
+def _along_valley(scene, gamma, photons, theta, f0, J, Rs, Ts, walked=None):
+    """A move along the direction the data pin least, and how well the walks
+    place the minimum along it.
 
     NOTE: along that direction a secant step of FD_STEP moves the residuals by
     less than the jitter of the common-random-number surface, so Gauss-Newton
     can stop far along the valley (measured: set mu 0.2, kappa 1e-4, g 0.5,
     Gamma 3.5 on the paper's plates, 1e5 photons: mu -44 percent with Phi
-    3.2e-4 against 1.8e-4 at the truth).  Phi at six points along the weakest
-    direction of the final Jacobian, with f0 at theta, gives a least-squares
-    parabola over the jitter; its vertex is taken only if Phi there, evaluated,
-    is below f0.  Returns (theta or None, evaluations)."""
-    mu, g = math.exp(theta[0]), math.tanh(theta[1])
-    v = np.asarray(_uncertainty(scene, J, Rs, Ts, mu, kappa, g, gamma)["weakest"])
-    d = np.array([v[0], v[2]])  # kappa follows by the profile
-    if not np.linalg.norm(d) >= 0.3:  # the weak direction is kappa's own (or the walks failed)
-        return None, 0
-    d = d / np.linalg.norm(d)
+    3.2e-4 against 1.8e-4 at the truth).  Phi at six points along the
+    profiled weakest direction (`_valley_direction`), with f0 at theta, gives
+    a least-squares parabola over the jitter; its vertex is taken only if Phi
+    there, evaluated, is below f0.
+
+    NOTE: the same scan tests the linearised uncertainty along the valley.
+    Measured (set 5, standard preset): Phi on the line through the truth,
+    averaged over four seeds, was flat within its jitter from -0.9 to +0.3 in
+    log mu (a factor 2.5), and fits from four seeds stopped at mu -25 to -39
+    percent (from the default start, mu 0.1), where the cross-product
+    Jacobian put mu's MC sigma at 5.5 percent: the linearised curvature of Phi
+    along the valley was 0.0096, the scan's 0.0017 +- 0.0006.  Where the scan
+    refutes the linearisation so (`_valley_sigma`), the valley's standard
+    deviation is the half-width over which the scan's parabola stays within
+    one jitter of its minimum: a search on a surface whose jitter decorrelates
+    beyond ~1 percent cannot tell points apart within it (set 5: 0.46 in log
+    mu, 30 percent).  Where the scan agrees (thin plates: 0.24-0.29 against a
+    linearised 0.04-0.05) the linearisation stands: there the fits' RMS
+    error in mu over six seeds, 3.6 percent, was near the linearised sigma,
+    2.2-3.2 percent, not the 8.6 percent the half-width would give.  The jitter of each Phi is its
+    MC standard deviation, the points taken as independent: var Phi = sum 4
+    s^2 sigma_mc^2 + 2 sigma_mc^4 at the expected residuals s (r^2 overstates
+    s^2 by sigma_mc^2).  Returns (theta or None, evaluations, `Valley` where
+    the linearisation was refuted, else None)."""
+    found = _valley_direction(scene, J, Rs, Ts)
+    if found is None:
+        return None, 0, None
+    d, curvature = found
     lo, hi = _VALLEY_OFFSETS
-    f_lo_hi = _profiled_points(scene, gamma, photons, theta + np.concatenate([lo, hi])[:, None] * d, walked)[1]
+    r, f_lo_hi, sigma = _profiled_points(scene, gamma, photons, theta + np.concatenate([lo, hi])[:, None] * d, walked)
     t = np.concatenate([lo, [0.0], hi])
-    a, b, _ = np.polyfit(t, np.concatenate([f_lo_hi[:3], [f0], f_lo_hi[3:]]), 2)
+    f = np.concatenate([f_lo_hi[:3], [f0], f_lo_hi[3:]])
+    if not np.all(np.isfinite(f)):
+        return None, 6, None
+    rel, w = np.asarray(scene.rel_uncertainty, float), np.tile(np.asarray(scene.weight, float), 2)
+    if scene.shape is not None:
+        rel, w = np.concatenate([rel, np.asarray(scene.shape.rel, float)]), np.pad(w, (0, len(scene.shape.rel)), constant_values=scene.shape.weight)
+    mc2 = w * np.maximum(sigma**2 - rel**2, 0.0)  # the residuals' MC variance (they carry sqrt(w))
+    # var Phi = sum 4 s^2 mc2 + 2 mc2^2 at the expected residuals s; E r^2 = s^2 + mc2
+    jitter = math.sqrt(float(np.mean(np.maximum(np.sum(4 * r**2 * mc2 - 2 * mc2**2, axis=1), np.sum(2 * mc2**2, axis=1)))))
+    sigma = _valley_sigma(t, f, jitter, curvature)
+    valley = None if sigma is None else Valley(d, sigma)
+    a, b, _ = np.polyfit(t, f, 2)
     if not a > 0:
-        return None, 6
+        return None, 6, valley
     tv = float(np.clip(-b / (2 * a), t[0], t[-1]))
     pts = theta + np.array([tv - 0.05, tv, tv + 0.05])[:, None] * d
     fv = _profiled_points(scene, gamma, photons, pts, walked)[1]
     i = int(np.argmin(fv))
-    return (pts[i] if fv[i] < f0 else None), 9
+    return (pts[i] if fv[i] < f0 else None), 9, valley
 
 
 def sized(scene: Scene, photons: int) -> Scene:
@@ -628,8 +711,9 @@ def fit_wavelength(
         return _linearized(scene, gamma, settings.photons, theta, kappa, walked)
 
     kappa, (R, T, Rs, Ts), J = linearized(theta2)
+    valley = None
     if m == "gauss-newton" and not held:
-        moved, ev = _along_valley(scene, gamma, settings.photons, theta2, f, J, Rs, Ts, kappa, walked)
+        moved, ev, valley = _along_valley(scene, gamma, settings.photons, theta2, f, J, Rs, Ts, walked)
         evaluations += ev
         stages.append(dict(photons=settings.photons, step="valley", evaluations=ev, moved=moved is not None))
         if moved is not None:
@@ -637,7 +721,7 @@ def fit_wavelength(
             kappa, (R, T, Rs, Ts), J = linearized(theta2)
     f, r = (np.asarray(x, float) for x in (phi(scene, R, T), residuals(scene, R, T)))
     values = (kappa, R, T, Rs, Ts, float(f), r)
-    return _finish(scene, gamma, theta2, values, J, status, evaluations, stages, t0)
+    return _finish(scene, gamma, theta2, values, J, status, evaluations, stages, t0, valley)
 
 
 def _simplex_stages(scene, gamma, theta, settings, stages):
@@ -686,7 +770,7 @@ def _information_noise(a, b, var):
     return np.sqrt(np.sum((a**2 - b**2) ** 2 / 4 / var[:, None] ** 2, axis=0))
 
 
-def _uncertainty(scene: Scene, J, R_stderr, T_stderr, mu, kappa, g, gamma) -> dict:
+def _uncertainty(scene: Scene, J, R_stderr, T_stderr, mu, kappa, g, gamma, valley: Valley | None = None) -> dict:
     """Standard deviations from two independent estimates J = (Ja, Jb) of the
     Jacobian (2C, 3) of R/R_E, T/T_E in (log mu, logit kappa, atanh g) and the
     model's standard errors (see `linearized_uncertainty`).
@@ -702,40 +786,62 @@ def _uncertainty(scene: Scene, J, R_stderr, T_stderr, mu, kappa, g, gamma) -> di
     information it has beyond that noise.  A direction whose information is
     below 1 / _SIGMA_CAP^2 is reported at that cap and flagged.
 
-    NOTE (a known defect): the central differences are biased along the valley,
-    a near-cancellation of the mu and g columns.  Measured (set 5 of
-    benchmarks/roundtrip.py, mu 0.2, kappa 1e-4, g 0.5, Gamma 3.5, standard
-    preset): at the fit, mu 45 percent low, the MC-only valley eigenvalue was
-    270 with a noise of 87 (-112 at the truth), so mu's MC sigma came out 5.5
-    percent (3.3 without the margin), while Phi along the valley from the fit
-    to the truth is flat within its jitter."""
+    NOTE: along the mu-g valley even that is not enough: the linearisation
+    holds over a step of the central differences, the valley's flatness over a
+    factor 2 in mu.  Measured (set 5 of benchmarks/roundtrip.py, mu 0.2, kappa
+    1e-4, g 0.5, Gamma 3.5, standard preset): at the fit, mu 45 percent low,
+    the MC-only valley information was 242 +- 91 (-126 +- 21 at the truth),
+    so mu's MC sigma came out 5.5 percent, while Phi along the valley was flat
+    within its jitter.  Where `valley` (the scan of `_along_valley`) places
+    the minimum less well than the linearisation, the MC part of the
+    covariance grows along it to the scan's variance (and the total by as
+    much), kappa following mu and g by its regression on them; a scan that
+    brackets no minimum above the jitter reads "not determined"."""
     Ja, Jb = J
     E = np.concatenate([np.asarray(scene.R_E, float), np.asarray(scene.T_E, float)])
     mc = np.concatenate([R_stderr, T_stderr]) / E  # relative
     dmc = float(jax.grad(lambda x: ghg_mean_cosine(x, jnp.asarray(float(gamma))))(jnp.asarray(float(g))))
-    out = {}
     if not (np.all(np.isfinite(Ja)) and np.all(np.isfinite(Jb)) and np.all(np.isfinite(mc))):  # failed walks: nothing to linearize
         nan = float("nan")
         return {**{f"{k}{tag}": nan for k in ("mu", "kappa", "g", "mean_cosine") for tag in ("", "_mc")},
                 "weakest": [nan] * 3, "weakest_sigma": nan, "determined": False}
-    for tag, var in (("", np.asarray(scene.rel_uncertainty, float) ** 2 + mc**2), ("_mc", mc**2)):
-        F = Ja.T @ (Jb / var[:, None])
-        w, v = np.linalg.eigh(0.5 * (F + F.T))
-        w = w - INFO_MARGIN * _information_noise(Ja @ v, Jb @ v, var)
-        order = np.argsort(w)
-        w, v = w[order], v[:, order]
-        floor = 1 / _SIGMA_CAP**2
-        cov = (v / np.maximum(w, floor)) @ v.T  # (3, 3) in (log mu, logit kappa, atanh g)
-        s = np.sqrt(np.diag(cov))
-        out[f"mu{tag}"] = mu * s[0]
-        out[f"kappa{tag}"] = kappa * (1 - kappa) * s[1]
-        out[f"g{tag}"] = (1 - g * g) * s[2]
-        out[f"mean_cosine{tag}"] = abs(dmc) * (1 - g * g) * s[2]
-        if not tag:
-            out["weakest"] = [float(x) for x in v[:, 0] * np.sign(v[np.argmax(np.abs(v[:, 0])), 0])]
-            out["weakest_sigma"] = float(1 / math.sqrt(max(w[0], floor)))
-            out["determined"] = bool(w[0] > floor)
-    return {k: (float(v) if not isinstance(v, (list, bool)) else v) for k, v in out.items()}
+    floor = 1 / _SIGMA_CAP**2
+    total, mc_only = (_covariance(Ja, Jb, var) for var in (np.asarray(scene.rel_uncertainty, float) ** 2 + mc**2, mc**2))
+    (cov, w, v), (cov_mc, _, _) = total, mc_only
+    weakest = v[:, 0] * np.sign(v[np.argmax(np.abs(v[:, 0])), 0])
+    weakest_sigma, determined = 1 / math.sqrt(max(w[0], floor)), bool(w[0] > floor)
+    if valley is not None:
+        # the MC part of the covariance raised along the valley to the scan's
+        # variance; the total by as much (the data's part is the linearisation's)
+        i, d = [0, 2], np.asarray(valley.direction, float)
+        C2 = cov_mc[np.ix_(i, i)]
+        deficit = valley.sigma**2 - d @ C2 @ d
+        if deficit > 0:
+            u = np.array([d[0], cov_mc[1, i] @ np.linalg.solve(C2, d), d[1]])
+            cov_mc, cov = (c + deficit * np.outer(u, u) for c in (cov_mc, cov))
+            along = math.sqrt(d @ cov[np.ix_(i, i)] @ d)
+            if along > weakest_sigma:
+                weakest, weakest_sigma = u / np.linalg.norm(u), along
+            determined = determined and valley.sigma < _SIGMA_CAP
+    out = dict(weakest=[float(x) for x in weakest], weakest_sigma=float(weakest_sigma), determined=determined)
+    for tag, c in (("", cov), ("_mc", cov_mc)):
+        s = np.sqrt(np.diag(c))
+        out[f"mu{tag}"] = float(mu * s[0])
+        out[f"kappa{tag}"] = float(kappa * (1 - kappa) * s[1])
+        out[f"g{tag}"] = float((1 - g * g) * s[2])
+        out[f"mean_cosine{tag}"] = float(abs(dmc) * (1 - g * g) * s[2])
+    return out
+
+
+def _covariance(Ja, Jb, var):
+    """(cov (3, 3) in (log mu, logit kappa, atanh g), the information's
+    eigenvalues after the margin, ascending, and their eigenvectors)."""
+    F = Ja.T @ (Jb / var[:, None])
+    w, v = np.linalg.eigh(0.5 * (F + F.T))
+    w = w - INFO_MARGIN * _information_noise(Ja @ v, Jb @ v, var)
+    order = np.argsort(w)
+    w, v = w[order], v[:, order]
+    return (v / np.maximum(w, 1 / _SIGMA_CAP**2)) @ v.T, w, v
 
 
 def linearized_uncertainty(scene: Scene, mu, kappa, g, gamma, photons) -> dict:
@@ -752,14 +858,15 @@ def linearized_uncertainty(scene: Scene, mu, kappa, g, gamma, photons) -> dict:
     return _uncertainty(scene, J, Rs, Ts, mu, kappa, g, gamma)
 
 
-def _finish(scene, gamma, theta, values, J, status, evaluations, stages, t0) -> PointFit:
+def _finish(scene, gamma, theta, values, J, status, evaluations, stages, t0, valley=None) -> PointFit:
     """The PointFit at theta = (log mu, atanh g) from its values (kappa, R, T,
-    R_stderr, T_stderr, Phi, residuals) and the Jacobian there (`_linearized`)."""
+    R_stderr, T_stderr, Phi, residuals), the Jacobian there (`_linearized`)
+    and the scan along the valley (`_along_valley`), if one ran."""
     kappa, R, T, Rs, Ts, f, r = values
     mu, g = math.exp(theta[0]), float(np.clip(math.tanh(theta[1]), -G_MAX, G_MAX))
     if not np.isfinite(f):
         status = "failed: non-finite objective"
-    unc = _uncertainty(scene, J, Rs, Ts, mu, kappa, g, gamma)
+    unc = _uncertainty(scene, J, Rs, Ts, mu, kappa, g, gamma, valley)
     return PointFit(
         mu=mu, kappa=kappa, g=g, gamma=float(gamma), mean_cosine=float(ghg_mean_cosine(jnp.asarray(g), jnp.asarray(float(gamma)))),
         phi=f, status=status, evaluations=evaluations, wall_s=time.perf_counter() - t0,
