@@ -2,7 +2,7 @@
 
     python benchmarks/roundtrip.py            # everything (about 35 minutes on 2 cores)
     python benchmarks/roundtrip.py --quick    # 2 sets, standard preset, 3 noise seeds
-    python benchmarks/roundtrip.py --fixed-only   # part 1 alone (about 25 minutes)
+    python benchmarks/roundtrip.py --fixed-only   # part 1 alone (about 25 minutes; --resume after a cut)
 
 The paper's three plates (1.55, 1.98, 3.15 mm), n = 1.495, smooth faces, the
 virtual goniometer, one wavelength, for five parameter sets spanning the paper's
@@ -34,6 +34,7 @@ import dataclasses
 import json
 import os
 import platform
+import subprocess
 import sys
 import time
 
@@ -137,6 +138,15 @@ def thin_rows(args, out, save):
               + f" | {row['wall_s']:.0f} |", flush=True)
 
 
+def source_commit():
+    """The git commit of the source tree, with "+dirty" where it has changes; None outside git."""
+    try:
+        run = lambda *a: subprocess.run(["git", *a], cwd=HERE, capture_output=True, text=True, check=True).stdout.strip()
+        return run("rev-parse", "HEAD") + ("+dirty" if run("status", "--porcelain", "--untracked-files=no") else "")
+    except (OSError, subprocess.CalledProcessError):
+        return None
+
+
 def pct(x):
     return f"{100 * x:+.2f}"
 
@@ -154,12 +164,14 @@ def main(argv=None):
                     help="only the Gamma-fixed rows, both presets (about 25 minutes), into results/roundtrip_fixed.json")
     ap.add_argument("--noise-only", action="store_true",
                     help="only the noise-seed table (set 0, Gamma fixed), into results/roundtrip_noise.json")
+    ap.add_argument("--resume", action="store_true",
+                    help="keep the Gamma-fixed rows already in the result file when it was made by this commit")
     args = ap.parse_args(argv)
     sets = SETS[:1] if args.noise_only else SETS[:2] if args.quick else SETS
     presets = ("standard",) if args.quick else ("standard", "precise")
     seeds = 3 if args.quick else args.seeds
     out = dict(
-        vsjax_version=vsjax.__version__, machine=f"{platform.machine()}, {os.cpu_count()} cores", python=sys.version.split()[0],
+        vsjax_version=vsjax.__version__, commit=source_commit(), machine=f"{platform.machine()}, {os.cpu_count()} cores", python=sys.version.split()[0],
         data_photons=args.data_photons, data_seed=11, wavelength_nm=WL, plates=PAPER_PLATES,
         presets={p: dataclasses.asdict(FIT_PRESETS[p]) for p in ("standard", "precise")},
         fixed=[], searched=[], noise=[],
@@ -180,12 +192,20 @@ def main(argv=None):
         print("## Gamma fixed, noise-free: error % (linearized MC sigma %)")
         print("| set (mu, kappa, g, Gamma) | preset | mu | kappa | g | mean cosine | evaluations | s |")
         print("|---|---|---|---|---|---|---|---|")
-    clean = []
-    for truth in sets[:1] if args.searched_only else sets:
-        ds = data(truth, args.data_photons)
-        clean.append(ds)
-        for preset in () if args.searched_only or args.noise_only else presets:
-            row = dict(truth=truth, preset=preset, **fixed_gamma(ds, truth, preset))
+    clean = [data(truth, args.data_photons) for truth in (sets[:1] if args.searched_only else sets)]
+    # every set at the standard preset before any at the precise one: a run
+    # cut short still has the whole standard table
+    done = {}
+    if args.resume and os.path.exists(path):
+        with open(path) as f:
+            old = json.load(f)
+        if old.get("commit") == out["commit"] and old.get("data_photons") == args.data_photons:
+            done = {(json.dumps(r["truth"], sort_keys=True), r["preset"]): r for r in old.get("fixed", [])}
+    for preset in () if args.searched_only or args.noise_only else presets:
+        for truth, ds in zip(sets, clean):
+            row = done.get((json.dumps(truth, sort_keys=True), preset))
+            if row is None:
+                row = dict(truth=truth, preset=preset, **fixed_gamma(ds, truth, preset))
             out["fixed"].append(row)
             save()
             print(f"| {truth['mu']}, {truth['kappa']}, {truth['g']}, {truth['gamma']} | {preset} | "
