@@ -7,7 +7,9 @@ Methods (`FitSettings.method`):
 - ``"gauss-newton"`` (default): Gauss-Newton on the residual vector over
   (log mu, atanh g), kappa profiled, with a secant Jacobian (`_gauss_newton`),
   then a parabola of Phi along the direction the data pin least
-  (`_along_valley`), which the secant cannot see through the MC jitter.
+  (`_along_valley`), which the secant cannot see through the MC jitter; the
+  same scan widens the reported uncertainty along that direction where it
+  refutes the linearisation (`_valley_sigma`).
 - ``"profile"``: Nelder-Mead over (log mu, atanh g) with kappa profiled
   out: for each (mu, g) the walks are run once and the kappa that minimises Phi
   is found from the same counts (`_objective.profile_kappa`), a 2-D search.
