@@ -490,6 +490,13 @@ _MAX_STEP = 0.3  # a trust region: at most a factor e^0.3 in mu per iteration
 SIGNIFICANCE = 2.0
 
 
+def _joint_rel(scene):
+    """The data's relative uncertainty of each joint residual (`joint_terms`:
+    the integrals', then the shape's rings)."""
+    rel = np.asarray(scene.rel_uncertainty, float)
+    return rel if scene.shape is None else np.concatenate([rel, np.asarray(scene.shape.rel, float)])
+
+
 def _significantly_better(scene, held, free) -> bool:
     """Whether the residuals `free` (r, sigma) fit significantly better than
     `held`: chi^2 lower by more than SIGNIFICANCE^2 (the data's noise) plus
@@ -498,9 +505,7 @@ def _significantly_better(scene, held, free) -> bool:
     of each sigma: var(chi^2) = sum 4 r^2 sigma_mc^2 / sigma^4."""
     if free[0] is None or held[0] is None:  # failed walks on one side: the other is better
         return held[0] is None and free[0] is not None
-    rel = np.asarray(scene.rel_uncertainty, float)
-    if scene.shape is not None:
-        rel = np.concatenate([rel, np.asarray(scene.shape.rel, float)])
+    rel = _joint_rel(scene)
 
     def chi2_jitter(r, sigma):
         mc2 = np.maximum(sigma**2 - rel**2, 0.0)
@@ -595,10 +600,9 @@ def _along_valley(scene, gamma, photons, theta, f0, J, Rs, Ts, walked=None):
     mu, 30 percent).  Where the scan agrees (thin plates: 0.24-0.29 against a
     linearised 0.04-0.05) the linearisation stands: there the fits' RMS
     error in mu over six seeds, 3.6 percent, was near the linearised sigma,
-    2.2-3.2 percent, not the 8.6 percent the half-width would give.  The jitter of each Phi is its
-    MC standard deviation, the points taken as independent: var Phi = sum 4
-    s^2 sigma_mc^2 + 2 sigma_mc^4 at the expected residuals s (r^2 overstates
-    s^2 by sigma_mc^2).  Returns (theta or None, evaluations, `Valley` where
+    2.2-3.2 percent, not the 8.6 percent the half-width would give.  The
+    jitter of each Phi is its MC standard deviation, the points taken as
+    independent (var Phi below).  Returns (theta or None, evaluations, `Valley` where
     the linearisation was refuted, else None)."""
     found = _valley_direction(scene, J, Rs, Ts)
     if found is None:
@@ -610,14 +614,14 @@ def _along_valley(scene, gamma, photons, theta, f0, J, Rs, Ts, walked=None):
     f = np.concatenate([f_lo_hi[:3], [f0], f_lo_hi[3:]])
     if not np.all(np.isfinite(f)):
         return None, 6, None
-    rel, w = np.asarray(scene.rel_uncertainty, float), np.tile(np.asarray(scene.weight, float), 2)
+    w = np.tile(np.asarray(scene.weight, float), 2)  # of each residual, as `joint_terms` orders them
     if scene.shape is not None:
-        rel, w = np.concatenate([rel, np.asarray(scene.shape.rel, float)]), np.pad(w, (0, len(scene.shape.rel)), constant_values=scene.shape.weight)
-    mc2 = w * np.maximum(sigma**2 - rel**2, 0.0)  # the residuals' MC variance (they carry sqrt(w))
+        w = np.concatenate([w, np.full(len(scene.shape.rel), scene.shape.weight)])
+    mc2 = w * np.maximum(sigma**2 - _joint_rel(scene) ** 2, 0.0)  # the residuals' MC variance (they carry sqrt(w))
     # var Phi = sum 4 s^2 mc2 + 2 mc2^2 at the expected residuals s; E r^2 = s^2 + mc2
-    jitter = math.sqrt(float(np.mean(np.maximum(np.sum(4 * r**2 * mc2 - 2 * mc2**2, axis=1), np.sum(2 * mc2**2, axis=1)))))
-    sigma = _valley_sigma(t, f, jitter, curvature)
-    valley = None if sigma is None else Valley(d, sigma)
+    var_phi = np.maximum(np.sum(4 * r**2 * mc2 - 2 * mc2**2, axis=1), np.sum(2 * mc2**2, axis=1))
+    along = _valley_sigma(t, f, math.sqrt(float(np.mean(var_phi))), curvature)
+    valley = None if along is None else Valley(d, along)
     a, b, _ = np.polyfit(t, f, 2)
     if not a > 0:
         return None, 6, valley
