@@ -171,7 +171,8 @@ def main(argv=None):
     presets = ("standard",) if args.quick else ("standard", "precise")
     seeds = 3 if args.quick else args.seeds
     out = dict(
-        vsjax_version=vsjax.__version__, commit=source_commit(), machine=f"{platform.machine()}, {os.cpu_count()} cores", python=sys.version.split()[0],
+        vsjax_version=vsjax.__version__, commit=source_commit(),
+        machine=f"{platform.machine()}, {os.cpu_count()} cores", python=sys.version.split()[0],
         data_photons=args.data_photons, data_seed=11, wavelength_nm=WL, plates=PAPER_PLATES,
         presets={p: dataclasses.asdict(FIT_PRESETS[p]) for p in ("standard", "precise")},
         fixed=[], searched=[], noise=[],

@@ -148,8 +148,6 @@ def test_information_noise_and_a_valley_lost_in_it():
     assert lucky >= 10 and capped >= 45, (lucky, capped)
 
 
-
-
 def test_valley_direction_profiles_kappa_and_a_refuting_scan_widens_the_valley():
     """`_valley_direction` on a Jacobian with a known mu-g valley: with kappa's
     column nearly zero (low absorption) the 3-D weakest direction is kappa's
@@ -189,12 +187,15 @@ def test_valley_direction_profiles_kappa_and_a_refuting_scan_widens_the_valley()
     d2, _ = _fit._valley_direction(scene, (J2, J2), mc, mc)
     wide = _fit._uncertainty(scene, (J2, J2), mc, mc, 0.1, kappa, 0.5, 1.5, _fit.Valley(d2, 0.5))
     assert plain["mu_mc"] < 0.1 * 0.1  # the MC part alone pins it well
-    assert wide["mu_mc"] == pytest.approx(0.1 * 0.5 * abs(d2[0]), rel=0.02)  # the scan's sigma, along log mu
+    # the scan's sigma along the valley; the linearised variance across it adds the rest (under 2 and 5 percent)
+    assert wide["mu_mc"] == pytest.approx(0.1 * 0.5 * abs(d2[0]), rel=0.02)
     assert wide["g_mc"] == pytest.approx(0.75 * 0.5 * abs(d2[1]), rel=0.05) and wide["kappa_mc"] > plain["kappa_mc"]
     # the total grows by the MC part's growth (the data's part is the linearisation's)
     assert wide["mu"] ** 2 - plain["mu"] ** 2 == pytest.approx(wide["mu_mc"] ** 2 - plain["mu_mc"] ** 2, rel=1e-6)
     assert plain["determined"] and wide["determined"]  # 0.5 is under the cap
     assert not _fit._uncertainty(scene, (J2, J2), mc, mc, 0.1, kappa, 0.5, 1.5, _fit.Valley(d2, _fit._SIGMA_CAP))["determined"]
+
+
 # --- a tiny dataset ---------------------------------------------------------------
 
 
